@@ -1,0 +1,472 @@
+"""AdaWorldPolicy: world model, action expert and force predictor joined layer by layer.
+
+Data flow (paper §Methodology)::
+
+    pixels [B,T_c,3,H,W] per view --tokenizer E--> latents [B,V,T_c,C,h,w] --+
+    force  [B,T_c,6]  (normalised) ------------------------------------------+--> streams --> velocities
+    action [B,T_a,A]  (normalised; noise in mode I, known in mode II) -------+      ^
+    state [B,S], text [B,L,Dt] --> shared conditioning (adaLN of every stream) -----+
+
+    mode I  "act":     history known, action tokens = targets          -> action [B,T_a,A]
+    mode II "imagine": history + action known, future latents/force = targets
+                       -> ("next","latents_imagined") [B,V,T_f,C,h,w], ("next","force_imagined") [B,T_a,6]
+
+Every token carries a mask (1 known, 0 target). Known tokens enter clean at flow time ``t_known``
+(~0) and are copied back after the last Euler step.
+"""
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torch import nn
+
+from awp_rl.modules.action_expert import ActionExpert
+from awp_rl.modules.config import Horizons, StreamConfig
+from awp_rl.modules.force_predictor import ForcePredictor
+from awp_rl.modules.fusion import FUSIONS, attention_mask, run_blocks
+from awp_rl.modules.sampler import Flow, euler_sample
+from awp_rl.modules.stream import StreamModule, StreamTokens
+from awp_rl.modules.tokenizers import Tokenizer
+from awp_rl.modules.world_model import WorldModel
+
+STREAMS = ("world_model", "action", "force")
+
+
+@dataclass(frozen=True)
+class AWPKeys:
+    """Tensordict keys the policy reads and writes (TorchRL style: keys are configuration)."""
+
+    views: tuple = ("pixels",)
+    state: Any = "state"
+    force: Any = "force"
+    action: Any = "action"
+    text: Any = "text_embedding"
+    action_is_pad: Any = "action_is_pad"
+    imagined_latents: Any = ("next", "latents_imagined")
+    imagined_force: Any = ("next", "force_imagined")
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "views", tuple(self.views))
+        if not self.views:
+            raise ValueError("AWPKeys.views must name at least one camera key")
+
+
+@dataclass
+class Prepared:
+    """A batch read from a tensordict and brought to model space (normalised, tokenised)."""
+
+    batch: int
+    latents: torch.Tensor | None = None  # [B, V, T_c, C, h, w]
+    future_latents: torch.Tensor | None = None  # [B, V, T_f, C, h, w]
+    state: torch.Tensor | None = None  # [B, S]
+    text: torch.Tensor | None = None  # [B, L, Dt]
+    force: torch.Tensor | None = None  # [B, T_fh, F]
+    future_force: torch.Tensor | None = None  # [B, T_a, F]
+    action: torch.Tensor | None = None  # [B, T_a, A]
+    action_is_pad: torch.Tensor | None = None  # [B, T_a] bool
+    extra: dict = field(default_factory=dict)
+
+
+def _shape_error(key, got, expected: str) -> ValueError:
+    return ValueError(f"key {key!r}: expected shape {expected}, got {tuple(got)}")
+
+
+class AdaWorldPolicy(TensorDictModuleBase):
+    """The AWP composite: any subset of the three streams, joined by a fusion of choice.
+
+    Args:
+        world_model: a :class:`~awp_rl.modules.world_model.WorldModel` (or ``None``).
+        action_expert: an :class:`~awp_rl.modules.action_expert.ActionExpert` (or ``None``).
+        force_predictor: a :class:`~awp_rl.modules.force_predictor.ForcePredictor` (or ``None``).
+
+    Keyword Args:
+        tokenizer: image encoder/decoder E(.) (required with a world model); the policy freezes it
+            (train it beforehand with its own ``loss``).
+        horizons: history / action horizon / imagined frames / frame stride.
+        fusion: ``"mmsa"`` (default), ``"cross_attention"`` or ``"concat"``.
+        num_steps: Euler steps of the sampler (2, 5, 10, 20 ...).
+        normalizers: ``nn.ModuleDict`` {"action"|"state"|"force": normaliser with
+            ``normalize``/``unnormalize``}; missing entries mean identity. Saved with the model.
+        keys: :class:`AWPKeys`.
+        t_known: flow time of known tokens (Cosmos conditions at sigma = 1e-4).
+        known_attends_known: known tokens attend only to known tokens (allows caching their K/V).
+
+    Example:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from awp_rl.modules import AdaWorldPolicy, PixelPatchTokenizer
+        >>> policy = AdaWorldPolicy.from_preset("tiny", tokenizer=PixelPatchTokenizer(8), action_dim=2, state_dim=2)
+        >>> td = TensorDict({"pixels": torch.randint(0, 255, (3, 2, 3, 32, 32), dtype=torch.uint8),
+        ...                  "state": torch.randn(3, 2, 2)}, batch_size=[3])
+        >>> policy.act(td)["action"].shape
+        torch.Size([3, 8, 2])
+        >>> policy.imagine(td)["next", "latents_imagined"].shape
+        torch.Size([3, 1, 2, 192, 4, 4])
+    """
+
+    def __init__(self, world_model: WorldModel | None = None, action_expert: ActionExpert | None = None,
+                 force_predictor: ForcePredictor | None = None, *, tokenizer: Tokenizer | None = None,
+                 horizons: Horizons | None = None, fusion: str = "mmsa", num_steps: int = 10,
+                 normalizers: nn.ModuleDict | None = None, keys: AWPKeys | None = None, t_known: float = 1e-4,
+                 known_attends_known: bool = False) -> None:
+        super().__init__()
+        given = {"world_model": world_model, "action": action_expert, "force": force_predictor}
+        expected = {"world_model": WorldModel, "action": ActionExpert, "force": ForcePredictor}
+        for name, mod in given.items():
+            if mod is not None and not isinstance(mod, expected[name]):
+                raise TypeError(f"AdaWorldPolicy: {name} must be a {expected[name].__name__}, got {type(mod).__name__}")
+        streams = {n: m for n, m in given.items() if m is not None}
+        if not streams:
+            raise ValueError("AdaWorldPolicy needs at least one stream (world_model, action_expert, force_predictor)")
+        if fusion not in FUSIONS:
+            raise ValueError(f"AdaWorldPolicy: unknown fusion {fusion!r}; expected one of {FUSIONS}")
+        if num_steps < 1:
+            raise ValueError(f"AdaWorldPolicy: num_steps must be >= 1, got {num_steps}")
+        cfgs = {n: m.cfg for n, m in streams.items()}
+        heads = {(c.num_heads, c.head_dim) for c in cfgs.values()}
+        if len(heads) > 1:
+            raise ValueError(f"AdaWorldPolicy: joined streams must share (num_heads, head_dim), got "
+                             f"{ {n: (c.num_heads, c.head_dim) for n, c in cfgs.items()} }")
+        depths = {c.depth for c in cfgs.values()}
+        if len(depths) > 1 and fusion != "concat":
+            raise ValueError(f"AdaWorldPolicy: joined streams must have equal depth, got { {n: c.depth for n, c in cfgs.items()} }")
+        if world_model is not None:
+            if tokenizer is None:
+                raise ValueError("AdaWorldPolicy: a world model needs a tokenizer (e.g. PixelPatchTokenizer)")
+            if tokenizer.latent_channels != world_model.cfg.in_channels:
+                raise ValueError(f"AdaWorldPolicy: tokenizer gives {tokenizer.latent_channels} latent channels but the "
+                                 f"world model expects in_channels={world_model.cfg.in_channels}")
+        self.streams = nn.ModuleDict(streams)
+        if tokenizer is not None:  # trained on its own beforehand (tokenizer.loss); frozen inside the policy
+            tokenizer.requires_grad_(False)
+        self.tokenizer = tokenizer
+        self.horizons = horizons or Horizons()
+        self.fusion = fusion
+        self.num_steps = num_steps
+        self.normalizers = normalizers if normalizers is not None else nn.ModuleDict()
+        self.keys = keys or AWPKeys()
+        self.t_known = t_known
+        self.known_attends_known = known_attends_known
+        self.primary = next(iter(streams))
+        if fusion == "concat":
+            # one shared set of blocks (the primary stream's); the others keep embedder + final layer
+            d = cfgs[self.primary].dim
+            self.concat_heads = nn.ModuleDict({n: streams[n].module.without_blocks() for n in streams if n != self.primary})
+            self.concat_in = nn.ModuleDict({n: (nn.Linear(cfgs[n].dim, d) if cfgs[n].dim != d else nn.Identity())
+                                            for n in self.concat_heads})
+            self.concat_out = nn.ModuleDict({n: (nn.Linear(d, cfgs[n].dim) if cfgs[n].dim != d else nn.Identity())
+                                             for n in self.concat_heads})
+            self.streams = nn.ModuleDict({self.primary: streams[self.primary]})
+        self.in_keys = self._in_keys()
+        self.out_keys = [self.keys.action] if "action" in streams else [self.keys.imagined_latents]
+
+    # -- construction --------------------------------------------------------------------------
+    @classmethod
+    def from_preset(cls, name: str, *, tokenizer: Tokenizer | None, action_dim: int = 2, state_dim: int | None = 2,
+                    force_dim: int = 6, with_world_model: bool = True, with_action: bool = True,
+                    with_force: bool = False, horizons: Horizons | None = None, device=None, **kwargs) -> "AdaWorldPolicy":
+        """Build the streams of a named preset (``tiny``, ``small``, ``paper``, ``paper_sim``).
+
+        ``device="meta"`` builds without allocating (parameter counts of ``paper``)."""
+        from awp_rl.modules.config import preset
+
+        latent = tokenizer.latent_channels if tokenizer is not None else 16
+        sizes = preset(name, latent_channels=latent, action_dim=action_dim, force_dim=force_dim, state_dim=state_dim)
+        with torch.device(device) if device is not None else _nullcontext():
+            wm = WorldModel(sizes.world_model) if with_world_model else None
+            ae = ActionExpert(sizes.action_expert) if with_action else None
+            fp = ForcePredictor(sizes.force_predictor) if with_force and sizes.force_predictor is not None else None
+        if with_force and sizes.force_predictor is None:
+            raise ValueError(f"preset {name!r} has no force predictor")
+        return cls(wm, ae, fp, tokenizer=tokenizer, horizons=horizons or sizes.horizons, **kwargs)
+
+    def config(self) -> dict[str, Any]:
+        """Everything needed to rebuild this policy (stored in checkpoints)."""
+        cfgs = {n: m.cfg.to_dict() for n, m in self.streams.items()}
+        if self.fusion == "concat":
+            cfgs.update({n: h.cfg.to_dict() for n, h in self.concat_heads.items()})
+        return {
+            "streams": {n: cfgs[n] for n in STREAMS if n in cfgs},
+            "tokenizer": self.tokenizer.config() if self.tokenizer is not None else None,
+            "horizons": asdict(self.horizons),
+            "fusion": self.fusion,
+            "num_steps": self.num_steps,
+            "keys": asdict(self.keys),
+            "t_known": self.t_known,
+            "known_attends_known": self.known_attends_known,
+            "normalizers": {k: getattr(v, "kind", type(v).__name__) for k, v in self.normalizers.items()},
+        }
+
+    @classmethod
+    def from_config(cls, config: dict[str, Any], normalizers: nn.ModuleDict | None = None) -> "AdaWorldPolicy":
+        from awp_rl.modules.tokenizers import make_tokenizer
+
+        streams = config["streams"]
+        mods = {
+            "world_model": WorldModel(StreamConfig.from_dict(streams["world_model"])) if "world_model" in streams else None,
+            "action_expert": ActionExpert(StreamConfig.from_dict(streams["action"])) if "action" in streams else None,
+            "force_predictor": ForcePredictor(StreamConfig.from_dict(streams["force"])) if "force" in streams else None,
+        }
+        keys = dict(config["keys"])
+        keys = {k: (tuple(v) if isinstance(v, list) else v) for k, v in keys.items()}
+        return cls(**mods, tokenizer=make_tokenizer(config["tokenizer"]) if config["tokenizer"] else None,
+                   horizons=Horizons(**config["horizons"]), fusion=config["fusion"], num_steps=config["num_steps"],
+                   normalizers=normalizers, keys=AWPKeys(**keys), t_known=config["t_known"],
+                   known_attends_known=config["known_attends_known"])
+
+    def _in_keys(self) -> list:
+        keys = []
+        if self.has("world_model"):
+            keys += list(self.keys.views)
+        if self._uses_state():
+            keys.append(self.keys.state)
+        if self.has("force"):
+            keys.append(self.keys.force)
+        return keys
+
+    def has(self, name: str) -> bool:
+        return name in self.streams or (self.fusion == "concat" and name in self.concat_heads)
+
+    def net(self, name: str):
+        if name in self.streams:
+            return self.streams[name].module
+        return self.concat_heads[name]
+
+    def stream_names(self) -> list[str]:
+        return [n for n in STREAMS if self.has(n)]
+
+    def _uses_state(self) -> bool:
+        return any(self.net(n).cfg.state_dim for n in self.stream_names())
+
+    # -- reading a tensordict ------------------------------------------------------------------
+    def _norm(self, key: str, x: torch.Tensor) -> torch.Tensor:
+        return self.normalizers[key].normalize(x) if key in self.normalizers else x
+
+    def _unnorm(self, key: str, x: torch.Tensor) -> torch.Tensor:
+        return self.normalizers[key].unnormalize(x) if key in self.normalizers else x
+
+    @staticmethod
+    def _get(td: TensorDictBase, key):
+        value = td.get(key, None)
+        if value is None:
+            raise KeyError(f"AdaWorldPolicy: the tensordict has no key {key!r} (keys: {sorted(map(str, td.keys(True, True)))})")
+        return value
+
+    def _seq(self, td, key, steps: int, feat: int | None, what: str, batch: int) -> torch.Tensor:
+        """Read ``[B, steps, feat]`` (``[B, feat]`` allowed when steps == 1)."""
+        x = self._get(td, key)
+        if not x.is_floating_point():
+            raise TypeError(f"key {key!r}: expected a floating-point tensor, got {x.dtype}")
+        x = x.reshape(batch, *x.shape[td.batch_dims:])
+        if x.dim() == 2 and steps == 1:
+            x = x.unsqueeze(1)
+        if x.dim() != 3 or x.shape[1] < steps or (feat is not None and x.shape[2] != feat):
+            raise _shape_error(key, x.shape, f"[B, {steps}, {feat if feat is not None else 'F'}] ({what})")
+        return x[:, -steps:] if what.startswith("history") else x[:, :steps]
+
+    def _frames(self, td, key, steps: int, batch: int, history: bool) -> torch.Tensor:
+        x = self._get(td, key)
+        x = x.reshape(batch, *x.shape[td.batch_dims:])
+        if x.dim() == 4 and steps == 1:
+            x = x.unsqueeze(1)
+        if x.dim() != 5 or x.shape[2] != 3 or x.shape[1] < steps:
+            raise _shape_error(key, x.shape, f"[B, {steps}, 3, H, W] ({'history' if history else 'future'} frames)")
+        if x.dtype != torch.uint8 and not x.is_floating_point():
+            raise TypeError(f"key {key!r}: expected uint8 or float pixels, got {x.dtype}")
+        return x[:, -steps:] if history else x[:, :steps]
+
+    @torch.no_grad()
+    def encode(self, td: TensorDictBase, future: bool = False, batch: int | None = None) -> torch.Tensor:
+        """Latents of the history frames (or of the future frames under ``("next", view)``): [B, V, T, C, h, w]."""
+        batch = batch if batch is not None else max(1, td.batch_size.numel())
+        h = self.horizons
+        lat = []
+        for view in self.keys.views:
+            key = ("next", view) if future else view
+            frames = self._frames(td, key, h.future_frames if future else h.history, batch, history=not future)
+            lat.append(self.tokenizer.encode(frames.to(self._device())))
+        return torch.stack(lat, dim=1)
+
+    def _device(self) -> torch.device:
+        return next(self.parameters()).device
+
+    def prepare(self, td: TensorDictBase, *, future: bool = False, action: bool = False) -> Prepared:
+        """Read history (and, if asked, the action chunk and the future) from ``td`` in model space."""
+        if td.batch_dims > 1:
+            raise ValueError(f"AdaWorldPolicy: expected a tensordict with at most one batch dim, got batch_size {tuple(td.batch_size)}")
+        b = max(1, td.batch_size.numel())
+        h, k = self.horizons, self.keys
+        p = Prepared(batch=b)
+        dev = self._device()
+        if self.has("world_model"):
+            p.latents = self.encode(td, batch=b)
+            if future:
+                p.future_latents = self.encode(td, future=True, batch=b)
+        if self._uses_state():
+            state_dim = next(self.net(n).cfg.state_dim for n in self.stream_names() if self.net(n).cfg.state_dim)
+            p.state = self._norm("state", self._seq(td, k.state, 1, state_dim, "history (last state)", b)[:, -1]).to(dev)
+        text = td.get(k.text, None)
+        if text is not None:
+            p.text = text.reshape(b, *text.shape[td.batch_dims:]).to(dev)
+        if self.has("force"):
+            fdim = self.net("force").cfg.in_channels
+            p.force = self._norm("force", self._seq(td, k.force, h.n_force_history, fdim, "history force", b)).to(dev)
+            if future:
+                p.future_force = self._norm("force", self._seq(td, ("next", k.force), h.horizon, fdim, "future force", b)).to(dev)
+        if action:
+            adim = self.net("action").cfg.in_channels if self.has("action") else None
+            p.action = self._norm("action", self._seq(td, k.action, h.horizon, adim, "action chunk", b)).to(dev)
+            pad = td.get(k.action_is_pad, None)
+            p.action_is_pad = (pad.reshape(b, -1)[:, : h.horizon].bool().to(dev) if pad is not None
+                               else torch.zeros(b, h.horizon, dtype=torch.bool, device=dev))
+        return p
+
+    # -- flows of the two modes ----------------------------------------------------------------
+    def flow(self, p: Prepared, mode: str) -> Flow:
+        """Token layout of a mode: ``{stream: (x, mask)}`` with clean known entries and zero targets.
+
+        Mode ``"act"``: history latents/force known, action = target (future frames absent, so
+        they take no part). Mode ``"imagine"``: history and action known, future latents/force = targets.
+        """
+        if mode not in ("act", "imagine"):
+            raise ValueError(f"mode must be 'act' or 'imagine', got {mode!r}")
+        b, h = p.batch, self.horizons
+        dev = self._device()
+        flow: Flow = {}
+        if mode == "act" and not self.has("action"):
+            raise ValueError("mode 'act' needs an action expert")
+        if mode == "imagine" and not (self.has("world_model") or self.has("force")):
+            raise ValueError("mode 'imagine' needs a world model or a force predictor")
+        if self.has("world_model"):
+            hist = p.latents
+            ones = torch.ones(hist.shape[:3], device=dev)
+            if mode == "act":
+                flow["world_model"] = (hist, ones)
+            else:
+                fut = p.future_latents if p.future_latents is not None else torch.zeros(
+                    hist.shape[0], hist.shape[1], self._future_latent_frames(hist), *hist.shape[3:], device=dev)
+                mask = torch.cat([ones, torch.zeros(fut.shape[:3], device=dev)], dim=2)
+                flow["world_model"] = (torch.cat([hist, fut.to(hist.dtype)], dim=2), mask)
+        if self.has("action"):
+            a_dim = self.net("action").cfg.in_channels
+            if mode == "act":
+                flow["action"] = (torch.zeros(b, h.horizon, a_dim, device=dev), torch.zeros(b, h.horizon, device=dev))
+            else:
+                if p.action is None:
+                    raise KeyError(f"mode 'imagine' needs the action chunk under {self.keys.action!r}")
+                flow["action"] = (p.action, torch.ones(b, h.horizon, device=dev))
+        if self.has("force"):
+            hist = p.force
+            ones = torch.ones(hist.shape[:2], device=dev)
+            if mode == "act":
+                flow["force"] = (hist, ones)
+            else:
+                fut = p.future_force if p.future_force is not None else torch.zeros(b, h.horizon, hist.shape[2], device=dev)
+                flow["force"] = (torch.cat([hist, fut], dim=1), torch.cat([ones, torch.zeros(fut.shape[:2], device=dev)], dim=1))
+        return flow
+
+    def _future_latent_frames(self, hist: torch.Tensor) -> int:
+        t_tok = getattr(self.tokenizer, "temporal_factor", 1)
+        f = self.horizons.future_frames
+        return f if t_tok == 1 else 1 + (f - 1) // t_tok
+
+    # -- the joint network ---------------------------------------------------------------------
+    def velocity(self, flow: Flow, t: torch.Tensor, state: torch.Tensor | None = None,
+                 text: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+        """Predicted velocity of every stream in ``flow`` at flow time ``t`` [B] (targets) / ``t_known`` (known)."""
+        names = [n for n in STREAMS if n in flow]
+        sts: dict[str, StreamTokens] = {}
+        for n in names:
+            x, mask = flow[n]
+            tg = torch.where(mask.bool(), torch.full_like(mask, self.t_known, dtype=torch.float32),
+                             t.float().view(-1, *([1] * (mask.dim() - 1))).expand(mask.shape))
+            sts[n] = self.net(n).embed(x, mask, tg, state, text)
+        if self.fusion == "concat":
+            primary = self.net(self.primary)
+            shared = []
+            for n in names:
+                st = sts[n]
+                if n == self.primary:
+                    shared.append(st)
+                    continue
+                x, mask = flow[n]
+                tg = torch.where(mask.bool(), torch.full_like(mask, self.t_known, dtype=torch.float32),
+                                 t.float().view(-1, 1).expand(mask.shape))
+                emb, lora = primary.conditioning(tg, state, primary._text(text)[1])
+                shared.append(StreamTokens(self.concat_in[n](st.tokens), emb, lora, st.rope, st.known, None, st.layout))
+            block_lists = [primary.blocks] * len(names)
+            outs = run_blocks(block_lists, shared, attention_mask(shared, "mmsa", self.known_attends_known))
+            outs = [o if n == self.primary else self.concat_out[n](o) for n, o in zip(names, outs)]
+        else:
+            stl = [sts[n] for n in names]
+            outs = run_blocks([self.net(n).blocks for n in names], stl,
+                              attention_mask(stl, self.fusion, self.known_attends_known))
+        return {n: self.net(n).head(o, sts[n]) for n, o in zip(names, outs)}
+
+    def sample(self, flow: Flow, state=None, text=None, num_steps: int | None = None,
+               generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
+        """Euler-sample all targets of ``flow`` (known entries returned unchanged)."""
+        return euler_sample(lambda f, t: self.velocity(f, t, state, text), flow, num_steps or self.num_steps, generator)
+
+    # -- entry points --------------------------------------------------------------------------
+    def _batched(self, td: TensorDictBase) -> tuple[TensorDictBase, bool]:
+        if td.batch_dims == 0:
+            return td.unsqueeze(0), True
+        return td, False
+
+    @torch.no_grad()
+    def act(self, td: TensorDictBase, num_steps: int | None = None, generator: torch.Generator | None = None) -> TensorDictBase:
+        """Mode I: sample the action chunk ``[B, T_a, A]`` into ``keys.action``."""
+        tdb, squeeze = self._batched(td)
+        p = self.prepare(tdb)
+        out = self.sample(self.flow(p, "act"), p.state, p.text, num_steps, generator)
+        action = self._unnorm("action", out["action"])
+        td.set(self.keys.action, action[0] if squeeze else action)
+        return td
+
+    @torch.no_grad()
+    def imagine(self, td: TensorDictBase, num_steps: int | None = None, generator: torch.Generator | None = None,
+                decode: bool = False) -> TensorDictBase:
+        """Mode II: given history and ``keys.action``, sample the future latents (and force)."""
+        tdb, squeeze = self._batched(td)
+        p = self.prepare(tdb, action=self.has("action"))
+        out = self.sample(self.flow(p, "imagine"), p.state, p.text, num_steps, generator)
+        results = {}
+        if "world_model" in out:
+            t_c = p.latents.shape[2]
+            results[self.keys.imagined_latents] = out["world_model"][:, :, t_c:]
+            if decode:
+                lat = out["world_model"][:, :, t_c:]
+                for i, view in enumerate(self.keys.views):
+                    results[("next", f"{view}_imagined")] = self.tokenizer.decode(lat[:, i])
+        if "force" in out:
+            results[self.keys.imagined_force] = self._unnorm("force", out["force"][:, p.force.shape[1]:])
+        for key, value in results.items():
+            td.set(key, value[0] if squeeze else value)
+        return td
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        """A policy in an env loop: mode I (``act``)."""
+        return self.act(tensordict)
+
+    def parameter_counts(self) -> dict[str, int]:
+        """Parameters per stream (and the tokenizer), counted without touching storage (meta-safe)."""
+        counts = {n: sum(p.numel() for p in self.net(n).parameters()) for n in self.stream_names()}
+        if self.fusion == "concat":
+            counts["concat_projections"] = sum(p.numel() for p in self.concat_in.parameters()) + sum(
+                p.numel() for p in self.concat_out.parameters())
+        if self.tokenizer is not None:
+            counts["tokenizer"] = sum(p.numel() for p in self.tokenizer.parameters())
+        return counts
+
+
+class _nullcontext:
+    def __enter__(self):
+        return None
+
+    def __exit__(self, *exc):
+        return False

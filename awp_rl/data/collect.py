@@ -1,0 +1,179 @@
+"""Roll out an expert in a TorchRL env and store the demonstrations on disk, resumably.
+
+Layout while collecting (``<path>.partial/``): one tensordict memmap directory per finished
+episode (``episodes/ep_000007``, moved into place by a rename once fully written) and
+``request.json`` (what is being collected). An interrupted run keeps the finished episodes; the
+episode that was cut off is redone from its seed. When every episode is there they are
+concatenated into ``<path>`` (see :mod:`awp_rl.data.storage`) in one atomic move, so an existing
+dataset at ``<path>`` stays intact until the new one is complete.
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from pathlib import Path
+from typing import Any, Callable, Mapping, Sequence
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torchrl.data import TensorStorage
+from torchrl.envs import EnvBase
+from tqdm.auto import tqdm
+
+from awp_rl.data.storage import read_metadata, read_steps, write_steps
+
+__all__ = ["collect_demonstrations", "load_demonstrations"]
+
+_REQUEST = "request.json"
+_EPISODES = "episodes"
+
+
+def collect_demonstrations(
+    env_factory: Callable[..., EnvBase],
+    expert_fn: Callable[[EnvBase, TensorDictBase], torch.Tensor] | TensorDictModuleBase,
+    n_episodes: int,
+    path: str | os.PathLike,
+    seeds: int | Sequence[int],
+    progress: bool = True,
+    resume: bool = True,
+    *,
+    env_kwargs: Mapping[str, Any] | None = None,
+    max_steps: int = 1000,
+    overwrite: bool = False,
+) -> TensorStorage:
+    """Collect ``n_episodes`` expert episodes into a step-level dataset at ``path``.
+
+    Episode ``i`` is rolled out from ``env.set_seed(seeds[i])`` until the env reports done or
+    ``max_steps`` steps. Every step is stored with its ``("next", ...)`` entries and an int64
+    ``episode`` id (``i``); pixel keys must be uint8 (``docs/data_contract.md``).
+
+    Args:
+        env_factory: builds the env, called once as ``env_factory(**env_kwargs)``.
+        expert_fn: either a callable ``(env, td) -> action`` (a tensor, written under
+            ``env.action_key``), or a TorchRL policy (a ``TensorDictModuleBase``) that writes
+            the action into the tensordict itself.
+        n_episodes: number of episodes.
+        path: dataset directory to create.
+        seeds: one seed per episode, or a first seed (episode ``i`` uses ``seeds + i``).
+            Keep demonstration seeds disjoint from evaluation seeds.
+        progress: show a tqdm bar over episodes.
+        resume: keep the finished episodes of an interrupted run with the same request, and
+            return an existing complete dataset at ``path`` made with the same request
+            without collecting again. ``resume=False`` starts from scratch.
+        env_kwargs: JSON-serialisable keyword arguments of ``env_factory``, saved in the
+            metadata.
+        max_steps: step limit per episode.
+        overwrite: replace a dataset at ``path`` made with a different request (it is only
+            replaced once the new one is complete).
+
+    Returns:
+        a memory-mapped :class:`~torchrl.data.TensorStorage` (see :func:`load_demonstrations`).
+
+    Example:
+        >>> storage = collect_demonstrations(make_env, lambda env, td: expert(td), 10,
+        ...                                  "demos/pusht", seeds=1000)  # doctest: +SKIP
+        >>> rb = TensorDictReplayBuffer(storage=storage, batch_size=64)  # doctest: +SKIP
+    """
+    path = Path(path)
+    env_kwargs = dict(env_kwargs or {})
+    if isinstance(seeds, int):
+        seeds = [seeds + i for i in range(n_episodes)]
+    seeds = [int(s) for s in seeds]
+    if n_episodes < 1 or len(seeds) != n_episodes:
+        raise ValueError(f"need n_episodes >= 1 and one seed per episode, got n_episodes={n_episodes}, {len(seeds)} seeds")
+    request = {"n_episodes": n_episodes, "seeds": seeds, "env_kwargs": env_kwargs, "max_steps": max_steps}
+    json.dumps(request)  # fail early on non-serialisable env kwargs
+
+    if path.exists():
+        meta = read_metadata(path)
+        same = {k: meta.get(k) for k in request} == request
+        if resume and same:
+            return read_steps(path)
+        if not overwrite:
+            raise FileExistsError(
+                f"{path} holds a dataset of another request ({ {k: meta.get(k) for k in request} }); "
+                "pass overwrite=True to replace it"
+            )
+
+    partial = path.with_name(f"{path.name}.partial")
+    episodes_dir = partial / _EPISODES
+    if partial.exists():
+        old = json.loads((partial / _REQUEST).read_text()) if (partial / _REQUEST).is_file() else None
+        if not resume or old != request:
+            shutil.rmtree(partial)
+    episodes_dir.mkdir(parents=True, exist_ok=True)
+    (partial / _REQUEST).write_text(json.dumps(request))
+    for leftover in episodes_dir.glob("*.writing"):  # the episode cut off last time
+        shutil.rmtree(leftover)
+
+    done = {i for i in range(n_episodes) if (episodes_dir / _episode_name(i)).is_dir()}
+    env = env_factory(**env_kwargs)
+    policy = _as_policy(env, expert_fn)
+    try:
+        bar = tqdm(total=n_episodes, initial=len(done), disable=not progress, desc="demonstrations", unit="ep")
+        with bar:
+            for i in range(n_episodes):
+                if i in done:
+                    continue
+                env.set_seed(seeds[i])
+                with torch.no_grad():
+                    rollout = env.rollout(max_steps, policy=policy, break_when_any_done=True, auto_reset=True)
+                rollout = _check_steps(rollout, i)
+                writing = episodes_dir / (_episode_name(i) + ".writing")
+                rollout.memmap(prefix=writing)
+                os.replace(writing, episodes_dir / _episode_name(i))
+                bar.update(1)
+                bar.set_postfix(steps=rollout.shape[0])
+    finally:
+        env.close()
+
+    episodes = [TensorDict.load_memmap(episodes_dir / _episode_name(i)) for i in range(n_episodes)]
+    n_steps = sum(ep.shape[0] for ep in episodes)
+    metadata = {"source": "collect_demonstrations", **request}
+    storage = write_steps(path, episodes, n_steps, metadata, overwrite=True)
+    del episodes
+    shutil.rmtree(partial)
+    return storage
+
+
+def load_demonstrations(path: str | os.PathLike) -> TensorStorage:
+    """Open a dataset made by :func:`collect_demonstrations` or a loader of :mod:`awp_rl.data.loaders`.
+
+    Returns a memory-mapped :class:`~torchrl.data.TensorStorage`; its metadata (episode count,
+    seeds, env kwargs, episode lengths) is in ``awp_rl.data.storage.read_metadata(path)``.
+    """
+    return read_steps(path)
+
+
+def _episode_name(i: int) -> str:
+    return f"ep_{i:06d}"
+
+
+def _as_policy(env: EnvBase, expert):
+    if isinstance(expert, TensorDictModuleBase):
+        return expert
+    if not callable(expert):
+        raise TypeError(f"expert_fn must be a callable (env, td) -> action or a TorchRL policy, got {type(expert)}")
+    action_key = env.action_key
+
+    def policy(td: TensorDictBase) -> TensorDictBase:
+        action = expert(env, td)
+        if isinstance(action, TensorDictBase):  # an expert that filled the td itself
+            return action
+        return td.set(action_key, torch.as_tensor(action, dtype=env.action_spec.dtype))
+
+    return policy
+
+
+def _check_steps(rollout: TensorDictBase, episode: int) -> TensorDictBase:
+    if rollout.ndim != 1:
+        raise ValueError(f"expected a rollout of batch size [T] from an unbatched env, got {rollout.batch_size}")
+    for key in rollout.keys(include_nested=True, leaves_only=True):
+        name = key[-1] if isinstance(key, tuple) else key
+        if name.startswith("pixels") and rollout.get(key).dtype != torch.uint8:
+            raise TypeError(f"{key!r} must be stored as uint8 (data contract), got {rollout.get(key).dtype}")
+    rollout = rollout.exclude("episode")
+    rollout.set("episode", torch.full(rollout.shape, episode, dtype=torch.int64))
+    return rollout

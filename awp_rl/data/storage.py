@@ -1,0 +1,186 @@
+"""Step-level datasets on disk: one memory-mapped TensorDict plus a JSON metadata file.
+
+Every dataset of awp_rl (collected demonstrations, converted Diffusion Policy zarr files,
+converted LeRobot datasets) is stored the same way, so the window sampler, the normalisers and
+the trainers see one layout::
+
+    <path>/
+      meta.json    {"format": "awp_rl.steps", "version": 1, "n_steps", "n_episodes",
+                    "episode_lengths", "keys", ...source-specific fields}
+      data/        a tensordict memmap directory (``TensorDict.memmap``), batch size [n_steps]
+
+Steps of one episode are contiguous and ordered; ``episode`` (int64, scalar per step) holds the
+trajectory id, observation keys follow TorchRL's ``("next", key)`` convention and pixels are
+uint8 ``[3, H, W]`` (``docs/data_contract.md``). Writes go to ``<path>.tmp-<pid>`` and are moved
+into place with one ``os.replace``, so a reader never sees a half-written dataset.
+"""
+from __future__ import annotations
+
+import json
+import os
+import shutil
+from pathlib import Path
+from typing import Any, Mapping
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data import TensorStorage
+
+FORMAT = "awp_rl.steps"
+VERSION = 1
+META_FILE = "meta.json"
+DATA_DIR = "data"
+
+
+def episode_lengths(episode: torch.Tensor) -> list[int]:
+    """Lengths of the runs of equal ids in a step-level ``episode`` vector (storage order).
+
+    >>> episode_lengths(torch.tensor([0, 0, 0, 4, 4, 7]))
+    [3, 2, 1]
+    """
+    if episode.numel() == 0:
+        return []
+    _, counts = torch.unique_consecutive(episode.reshape(-1), return_counts=True)
+    return counts.tolist()
+
+
+def shift_within_episodes(value: torch.Tensor, episode: torch.Tensor) -> torch.Tensor:
+    """``value`` of the next step of the same episode; an episode's last step repeats itself.
+
+    Builds ``("next", key)`` entries for datasets that store observations only once per step.
+
+    >>> shift_within_episodes(torch.arange(5), torch.tensor([0, 0, 0, 1, 1]))
+    tensor([1, 2, 2, 4, 4])
+    """
+    n = value.shape[0]
+    nxt = torch.arange(1, n + 1).clamp_max(n - 1)
+    last = torch.ones(n, dtype=torch.bool)
+    last[:-1] = episode[1:] != episode[:-1]
+    nxt = torch.where(last, torch.arange(n), nxt)
+    return value[nxt]
+
+
+def write_steps(
+    path: str | os.PathLike,
+    chunks,
+    n_steps: int,
+    metadata: Mapping[str, Any] | None = None,
+    *,
+    overwrite: bool = False,
+) -> TensorStorage:
+    """Write step-level TensorDict chunks into a dataset directory, atomically.
+
+    Args:
+        path: the dataset directory to create.
+        chunks: an iterable of TensorDicts with batch size ``[n]`` that concatenate (in order) to
+            ``n_steps`` steps; all share the keys, dtypes and shapes of the first.
+        n_steps: total number of steps.
+        metadata: JSON-serialisable fields added to ``meta.json``.
+        overwrite: replace an existing dataset at ``path`` (otherwise ``FileExistsError``).
+
+    Returns:
+        a :class:`~torchrl.data.TensorStorage` over the memory-mapped data (see
+        :func:`read_steps`).
+    """
+    path = Path(path)
+    if path.exists() and not overwrite:
+        raise FileExistsError(f"dataset directory {path} exists; pass overwrite=True to replace it")
+    tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}")
+    if tmp.exists():
+        shutil.rmtree(tmp)
+    tmp.mkdir(parents=True)
+    out = None
+    cursor = 0
+    try:
+        for chunk in chunks:
+            if out is None:
+                # allocate the full [n_steps] memmap from the first chunk's layout
+                out = chunk[:1].expand(n_steps).memmap_like(prefix=tmp / DATA_DIR)
+            n = chunk.shape[0]
+            if cursor + n > n_steps:
+                raise ValueError(f"chunks hold more than the announced n_steps={n_steps}")
+            out[cursor : cursor + n] = chunk
+            cursor += n
+        if out is None or cursor != n_steps:
+            raise ValueError(f"chunks hold {cursor} steps, expected n_steps={n_steps} (> 0)")
+        lengths = episode_lengths(out.get("episode"))
+        meta = {
+            "format": FORMAT,
+            "version": VERSION,
+            "n_steps": n_steps,
+            "n_episodes": len(lengths),
+            "episode_lengths": lengths,
+            "keys": [_key_str(k) for k in out.keys(include_nested=True, leaves_only=True)],
+            **(dict(metadata) if metadata else {}),
+        }
+        (tmp / META_FILE).write_text(json.dumps(meta, indent=1))
+        del out
+        _replace_dir(tmp, path)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return read_steps(path)
+
+
+def read_steps(path: str | os.PathLike) -> TensorStorage:
+    """Open a dataset written by :func:`write_steps` as a memory-mapped TensorStorage.
+
+    Nothing is copied into memory: indexing the storage reads the memmap files.
+
+    >>> import tempfile
+    >>> td = TensorDict({"episode": torch.tensor([0, 0, 1]), "action": torch.zeros(3, 2)}, [3])
+    >>> path = tempfile.mkdtemp() + "/ds"
+    >>> storage = write_steps(path, [td], 3)
+    >>> len(storage), read_metadata(path)["n_episodes"]
+    (3, 2)
+    """
+    path = Path(path)
+    meta_file, data_dir = path / META_FILE, path / DATA_DIR
+    if not meta_file.is_file():
+        raise FileNotFoundError(f"{path} is not an awp_rl dataset: missing {meta_file}")
+    if not (data_dir / "meta.json").is_file():
+        raise FileNotFoundError(f"{path} is not an awp_rl dataset: missing memmap data in {data_dir}")
+    meta = json.loads(meta_file.read_text())
+    if meta.get("format") != FORMAT:
+        raise ValueError(f"{meta_file} has format {meta.get('format')!r}, expected {FORMAT!r}")
+    data = TensorDict.load_memmap(data_dir)
+    return TensorStorage(data)
+
+
+def read_metadata(path: str | os.PathLike) -> dict:
+    """The ``meta.json`` of a dataset directory."""
+    meta_file = Path(path) / META_FILE
+    if not meta_file.is_file():
+        raise FileNotFoundError(f"{path} is not an awp_rl dataset: missing {meta_file}")
+    return json.loads(meta_file.read_text())
+
+
+def storage_data(storage) -> TensorDictBase:
+    """The filled part of a TensorStorage (or replay buffer) as a TensorDict of views.
+
+    For memory-mapped storages this is cheap: entries stay memory-mapped until indexed.
+    """
+    storage = getattr(storage, "storage", storage)  # a replay buffer -> its storage
+    if not isinstance(storage, TensorStorage):
+        raise TypeError(f"expected a torchrl TensorStorage or a replay buffer over one, got {type(storage)}")
+    if len(storage) == 0:
+        raise ValueError("the storage is empty")
+    data = storage[:]
+    if not isinstance(data, TensorDictBase):
+        raise TypeError(f"expected a storage of TensorDicts, got {type(data)}")
+    return data
+
+
+def _replace_dir(src: Path, dst: Path) -> None:
+    # os.replace cannot replace a non-empty directory: move the old one aside first.
+    if dst.exists():
+        old = dst.with_name(f"{dst.name}.old-{os.getpid()}")
+        os.replace(dst, old)
+        os.replace(src, dst)
+        shutil.rmtree(old, ignore_errors=True)
+    else:
+        os.replace(src, dst)
+
+
+def _key_str(key) -> str:
+    return ".".join(key) if isinstance(key, tuple) else key

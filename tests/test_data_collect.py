@@ -1,0 +1,173 @@
+"""Collecting demonstrations: layout, resume after an interruption, metadata."""
+from __future__ import annotations
+
+import json
+
+import pytest
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
+from torchrl.data import Bounded, Composite, Unbounded
+from torchrl.envs import EnvBase
+
+from awp_rl.data.collect import collect_demonstrations, load_demonstrations
+from awp_rl.data.storage import read_metadata
+
+
+class CountingPixelEnv(EnvBase):
+    """A tiny env whose observations encode (seed, step) exactly.
+
+    pixels[c] = (seed, step, 7) as uint8 [3, 8, 8]; state = (seed, step); episode length
+    3 + seed % 4; the next observation also records the action taken (``last_action``).
+    """
+
+    def __init__(self, size: int = 8):
+        super().__init__(batch_size=torch.Size([]))
+        self.observation_spec = Composite(
+            pixels=Bounded(0, 255, shape=(3, size, size), dtype=torch.uint8),
+            state=Unbounded(shape=(2,)),
+            last_action=Unbounded(shape=(2,)),
+        )
+        self.action_spec = Bounded(-1000.0, 1000.0, shape=(2,))
+        self.reward_spec = Unbounded(shape=(1,))
+        self.size = size
+        self._seed = 0
+
+    def _obs(self, step: int, last_action: torch.Tensor) -> TensorDict:
+        pixels = torch.empty(3, self.size, self.size, dtype=torch.uint8)
+        pixels[0], pixels[1], pixels[2] = self._seed % 256, step, 7
+        state = torch.tensor([float(self._seed), float(step)])
+        return TensorDict(pixels=pixels, state=state, last_action=last_action)
+
+    def _reset(self, tensordict=None, **kwargs):
+        self._step_count = 0
+        td = self._obs(0, torch.zeros(2))
+        td.set("done", torch.zeros(1, dtype=torch.bool))
+        td.set("terminated", torch.zeros(1, dtype=torch.bool))
+        return td
+
+    def _step(self, tensordict):
+        self._step_count += 1
+        td = self._obs(self._step_count, tensordict.get("action").clone())
+        end = self._step_count >= 3 + self._seed % 4
+        td.set("reward", torch.zeros(1))
+        td.set("done", torch.tensor([end]))
+        td.set("terminated", torch.tensor([end]))
+        return td
+
+    def _set_seed(self, seed):
+        self._seed = int(seed)
+
+
+def expert(env, td):
+    """A trivial expert: the action is the state plus 0.5 (so it can be matched to its step)."""
+    return td.get("state") + 0.5
+
+
+def test_collect_layout_and_alignment(tmp_path):
+    storage = collect_demonstrations(CountingPixelEnv, expert, 3, tmp_path / "demos", seeds=10, progress=False)
+    data = storage[:]
+    lengths = [3 + s % 4 for s in (10, 11, 12)]
+    assert len(storage) == sum(lengths)
+    assert data["pixels"].dtype == torch.uint8 and data["pixels"].shape[1:] == (3, 8, 8)
+    assert data["episode"].tolist() == sum(([i] * n for i, n in enumerate(lengths)), [])
+    # o_t, a_t, o_{t+1} of one step line up
+    step = data["pixels"][:, 1, 0, 0].long()
+    assert torch.equal(data["state"][:, 1].long(), step)
+    assert torch.equal(data["next", "pixels"][:, 1, 0, 0].long(), step + 1)
+    assert torch.equal(data["action"], data["state"] + 0.5)
+    assert torch.equal(data["next", "last_action"], data["action"])
+    assert torch.equal(data["pixels"][:, 0, 0, 0].long(), data["episode"] + 10)
+    # done exactly at each episode's last step
+    ends = torch.tensor(lengths).cumsum(0) - 1
+    assert data["next", "done"].squeeze(-1).nonzero().squeeze(-1).tolist() == ends.tolist()
+    meta = read_metadata(tmp_path / "demos")
+    assert meta["n_episodes"] == 3 and meta["seeds"] == [10, 11, 12] and meta["episode_lengths"] == lengths
+    reopened = load_demonstrations(tmp_path / "demos")
+    assert torch.equal(reopened[:]["pixels"], data["pixels"])
+    assert not (tmp_path / "demos.partial").exists()
+
+
+def test_collect_accepts_torchrl_policy(tmp_path):
+    policy = TensorDictModule(lambda s: s * 0 + 1.0, in_keys=["state"], out_keys=["action"])
+    storage = collect_demonstrations(CountingPixelEnv, policy, 2, tmp_path / "d", seeds=[0, 1], progress=False)
+    assert torch.equal(storage[:]["action"], torch.ones(len(storage), 2))
+
+
+class _Interrupt(Exception):
+    pass
+
+
+def test_resume_after_interruption(tmp_path):
+    path = tmp_path / "demos"
+    calls = []
+
+    def flaky_expert(env, td):
+        calls.append(int(td["state"][0]))
+        if len(calls) == 12:  # in the middle of the third episode (lengths 3, 4, 5, 6)
+            raise _Interrupt
+        return expert(env, td)
+
+    with pytest.raises(_Interrupt):
+        collect_demonstrations(CountingPixelEnv, flaky_expert, 4, path, seeds=0, progress=False)
+    assert not path.exists()  # nothing half-written in place
+    finished = sorted(p.name for p in (tmp_path / "demos.partial" / "episodes").iterdir())
+    assert finished == ["ep_000000", "ep_000001"]
+
+    resumed_steps = []
+
+    def counting_expert(env, td):
+        resumed_steps.append(1)
+        return expert(env, td)
+
+    storage = collect_demonstrations(CountingPixelEnv, counting_expert, 4, path, seeds=0, progress=False)
+    assert len(resumed_steps) == 5 + 6  # only the cut-off episode and the last one were rolled out
+    reference = collect_demonstrations(CountingPixelEnv, expert, 4, tmp_path / "ref", seeds=0, progress=False)
+    assert (storage[:] == reference[:]).all()
+    assert read_metadata(path)["n_episodes"] == 4
+
+    # a complete dataset with the same request is returned as is, without rolling out again
+    def no_expert(env, td):
+        raise AssertionError("should not collect again")
+
+    again = collect_demonstrations(CountingPixelEnv, no_expert, 4, path, seeds=0, progress=False)
+    assert len(again) == len(storage)
+
+
+def test_existing_dataset_is_kept_until_the_new_one_is_complete(tmp_path):
+    path = tmp_path / "demos"
+    collect_demonstrations(CountingPixelEnv, expert, 2, path, seeds=0, progress=False)
+    with pytest.raises(FileExistsError, match="overwrite=True"):
+        collect_demonstrations(CountingPixelEnv, expert, 3, path, seeds=0, progress=False)
+
+    def failing(env, td):
+        raise _Interrupt
+
+    with pytest.raises(_Interrupt):
+        collect_demonstrations(CountingPixelEnv, failing, 3, path, seeds=0, progress=False, overwrite=True)
+    assert read_metadata(path)["n_episodes"] == 2
+    storage = collect_demonstrations(CountingPixelEnv, expert, 3, path, seeds=0, progress=False, overwrite=True)
+    assert read_metadata(path)["n_episodes"] == 3 and len(storage) == 3 + 4 + 5
+
+
+def test_env_kwargs_and_progress_bar(tmp_path, capsys):
+    storage = collect_demonstrations(
+        CountingPixelEnv, expert, 1, tmp_path / "d", seeds=[3], env_kwargs={"size": 4}, progress=True
+    )
+    assert storage[:]["pixels"].shape[-2:] == (4, 4)
+    assert json.loads((tmp_path / "d" / "meta.json").read_text())["env_kwargs"] == {"size": 4}
+    assert "demonstrations" in capsys.readouterr().err
+
+
+def test_float_pixels_are_rejected(tmp_path):
+    class FloatPixels(CountingPixelEnv):
+        def _obs(self, step, last_action):
+            td = super()._obs(step, last_action)
+            return td.set("pixels", td["pixels"].float())
+
+        def __init__(self):
+            super().__init__()
+            self.observation_spec["pixels"] = Unbounded(shape=(3, 8, 8))
+
+    with pytest.raises(TypeError, match="uint8"):
+        collect_demonstrations(FloatPixels, expert, 1, tmp_path / "d", seeds=0, progress=False)

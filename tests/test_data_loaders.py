@@ -1,0 +1,222 @@
+"""Loaders of public formats, tested on small files written in those layouts."""
+from __future__ import annotations
+
+import importlib.util
+import io
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from awp_rl.data.collect import load_demonstrations
+from awp_rl.data.loaders import load_lerobot, load_pusht_zarr
+from awp_rl.data.storage import read_metadata
+from awp_rl.data.windows import WindowDataset
+
+zarr = pytest.importorskip("zarr")
+pa = pytest.importorskip("pyarrow")
+pq = pytest.importorskip("pyarrow.parquet")
+Image = pytest.importorskip("PIL.Image")
+
+ENDS = [4, 7, 12]  # three episodes of 4, 3, 5 steps
+
+
+def _frames(n, h=6, w=5):
+    """[n, h, w, 3] images whose pixel (0, 0) encodes the frame number."""
+    img = np.zeros((n, h, w, 3), dtype=np.uint8)
+    img[:, 0, 0, 0] = np.arange(n)
+    img[:, :, :, 1] = 200
+    return img
+
+
+def _write_pusht(path, img_dtype="float32", drop=None):
+    n = ENDS[-1]
+    root = zarr.open_group(str(path), mode="w", zarr_format=2)
+    if img_dtype == "unit_float":
+        img = _frames(n).astype("float32") / 255.0
+    else:
+        img = _frames(n).astype(img_dtype)
+    arrays = {
+        "data/img": img,
+        "data/state": np.stack([np.arange(n), -np.arange(n), np.ones(n), np.zeros(n), np.full(n, 0.5)], 1).astype("float32"),
+        "data/action": np.stack([np.arange(n) + 0.5, np.zeros(n)], 1).astype("float32"),
+        "data/keypoint": np.zeros((n, 9, 2), dtype="float32"),
+        "meta/episode_ends": np.array(ENDS, dtype="int64"),
+    }
+    for name, value in arrays.items():
+        if name != drop:
+            root.create_array(name, shape=value.shape, dtype=value.dtype, chunks=(5,) + value.shape[1:])[:] = value
+    return path
+
+
+@pytest.mark.parametrize("img_dtype", ["float32", "uint8", "unit_float"])
+def test_pusht_zarr(tmp_path, img_dtype):
+    storage = load_pusht_zarr(_write_pusht(tmp_path / "pusht.zarr", img_dtype), progress=False, chunk_steps=5)
+    data = storage[:]
+    assert len(storage) == 12
+    assert data["pixels"].dtype == torch.uint8 and data["pixels"].shape == (12, 3, 6, 5)
+    assert data["pixels"][:, 0, 0, 0].tolist() == list(range(12)) and (data["pixels"][:, 1] == 200).all()
+    assert data["state"].shape == (12, 2) and torch.equal(data["state"][:, 0], torch.arange(12.0))
+    assert data["pusht_state"].shape == (12, 5) and data["keypoint"].shape == (12, 9, 2)
+    assert torch.equal(data["action"][:, 0], torch.arange(12.0) + 0.5)
+    assert data["episode"].tolist() == [0] * 4 + [1] * 3 + [2] * 5
+    # ("next", ...): next step of the same episode, the last step repeats itself
+    nxt = data["next", "pixels"][:, 0, 0, 0].tolist()
+    assert nxt == [1, 2, 3, 3, 5, 6, 6, 8, 9, 10, 11, 11]
+    assert data["next", "done"].squeeze(-1).nonzero().squeeze(-1).tolist() == [3, 6, 11]
+
+
+def test_pusht_zarr_on_disk_feeds_windows(tmp_path):
+    load_pusht_zarr(_write_pusht(tmp_path / "pusht.zarr"), tmp_path / "ds", progress=False, next_obs=False)
+    storage = load_demonstrations(tmp_path / "ds")
+    assert read_metadata(tmp_path / "ds")["n_episodes"] == 3
+    assert ("next", "pixels") not in storage[:].keys(include_nested=True)
+    window = WindowDataset(storage, history=2, horizon=3, future_frames=3)[3]  # last step of episode 0
+    assert window["pixels"][:, 0, 0, 0].tolist() == [2, 3]
+    assert window["next", "pixels"][:, 0, 0, 0].tolist() == [3, 3, 3]  # padded with the last frame
+    assert window["action_is_pad"].tolist() == [False, True, True]
+
+
+@pytest.mark.parametrize("missing", ["data/state", "meta/episode_ends", "data/img"])
+def test_pusht_zarr_missing_key(tmp_path, missing):
+    with pytest.raises(KeyError, match=missing):
+        load_pusht_zarr(_write_pusht(tmp_path / "p.zarr", drop=missing), progress=False)
+
+
+def test_pusht_zarr_inconsistent_episode_ends(tmp_path):
+    path = _write_pusht(tmp_path / "p.zarr")
+    zarr.open_group(str(path), mode="r+")["meta/episode_ends"][:] = [4, 7, 11]
+    with pytest.raises(ValueError, match="episode_ends"):
+        load_pusht_zarr(path, progress=False)
+
+
+# ---------------------------------------------------------------------------------------------
+LENGTHS = [3, 4, 2]
+
+
+def _png(frame):
+    buf = io.BytesIO()
+    Image.fromarray(frame).save(buf, format="PNG")
+    return buf.getvalue()
+
+
+def _episode_table(ep, start, length, with_images=True):
+    img = _frames(start + length)[start:]
+    cols = {
+        "observation.state": pa.array([[float(start + i), 1.0] for i in range(length)], pa.list_(pa.float32())),
+        "action": pa.array([[float(start + i) + 0.5, 0.0] for i in range(length)], pa.list_(pa.float32())),
+        "episode_index": pa.array([ep] * length, pa.int64()),
+        "frame_index": pa.array(range(length), pa.int64()),
+        "index": pa.array(range(start, start + length), pa.int64()),
+        "timestamp": pa.array([i / 10 for i in range(length)], pa.float32()),
+        "task_index": pa.array([0] * length, pa.int64()),
+        "next.reward": pa.array([0.1] * length, pa.float32()),
+        "next.done": pa.array([i == length - 1 for i in range(length)], pa.bool_()),
+    }
+    if with_images:
+        cols["observation.image"] = pa.array([{"bytes": _png(f), "path": None} for f in img],
+                                             pa.struct([("bytes", pa.binary()), ("path", pa.string())]))
+    return pa.table(cols)
+
+
+def _info(version, video=False):
+    features = {
+        "observation.state": {"dtype": "float32", "shape": [2]},
+        "action": {"dtype": "float32", "shape": [2]},
+        "observation.image": {"dtype": "video" if video else "image", "shape": [6, 5, 3], "names": ["height", "width", "channel"]},
+        "episode_index": {"dtype": "int64", "shape": [1]},
+        "frame_index": {"dtype": "int64", "shape": [1]},
+        "index": {"dtype": "int64", "shape": [1]},
+        "timestamp": {"dtype": "float32", "shape": [1]},
+        "task_index": {"dtype": "int64", "shape": [1]},
+        "next.reward": {"dtype": "float32", "shape": [1]},
+        "next.done": {"dtype": "bool", "shape": [1]},
+    }
+    info = {"codebase_version": version, "fps": 10, "chunks_size": 1000, "features": features,
+            "total_episodes": len(LENGTHS), "total_frames": sum(LENGTHS)}
+    if version.startswith("v2"):
+        info["data_path"] = "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet"
+        info["video_path"] = "videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4"
+    else:
+        info["data_path"] = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet"
+        info["video_path"] = "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4"
+    return info
+
+
+def _write_lerobot(root, version, video=False):
+    (root / "meta").mkdir(parents=True)
+    (root / "meta" / "info.json").write_text(json.dumps(_info(version, video)))
+    starts = np.concatenate([[0], np.cumsum(LENGTHS)[:-1]]).tolist()
+    tables = [_episode_table(e, s, n, with_images=not video) for e, (s, n) in enumerate(zip(starts, LENGTHS))]
+    if version.startswith("v2"):
+        (root / "meta" / "episodes.jsonl").write_text(
+            "\n".join(json.dumps({"episode_index": e, "tasks": ["push"], "length": n}) for e, n in enumerate(LENGTHS)))
+        (root / "data" / "chunk-000").mkdir(parents=True)
+        for e, table in enumerate(tables):
+            pq.write_table(table, root / "data" / "chunk-000" / f"episode_{e:06d}.parquet")
+    else:
+        (root / "meta" / "episodes" / "chunk-000").mkdir(parents=True)
+        pq.write_table(pa.table({"episode_index": list(range(len(LENGTHS))), "length": LENGTHS,
+                                 "data/chunk_index": [0] * 3, "data/file_index": [0, 0, 1]}),
+                       root / "meta" / "episodes" / "chunk-000" / "file-000.parquet")
+        (root / "data" / "chunk-000").mkdir(parents=True)
+        pq.write_table(pa.concat_tables(tables[:2]).take([6, 0, 1, 2, 3, 4, 5]),  # rows out of order
+                       root / "data" / "chunk-000" / "file-000.parquet")
+        pq.write_table(tables[2], root / "data" / "chunk-000" / "file-001.parquet")
+    return root
+
+
+@pytest.mark.parametrize("version", ["v2.1", "v3.0"])
+def test_lerobot_image_dataset(tmp_path, version):
+    storage = load_lerobot(_write_lerobot(tmp_path / "ds", version), tmp_path / "out", progress=False)
+    data = storage[:]
+    n = sum(LENGTHS)
+    assert len(storage) == n and read_metadata(tmp_path / "out")["codebase_version"] == version
+    assert data["pixels"].dtype == torch.uint8 and data["pixels"].shape == (n, 3, 6, 5)
+    assert data["pixels"][:, 0, 0, 0].tolist() == list(range(n))
+    assert torch.equal(data["state"][:, 0], torch.arange(float(n))) and data["state"].shape == (n, 2)
+    assert torch.equal(data["action"][:, 0], torch.arange(float(n)) + 0.5)
+    assert data["episode"].tolist() == [0] * 3 + [1] * 4 + [2] * 2 and data["episode"].dtype == torch.int64
+    assert data["next", "reward"].shape == (n, 1) and data["next", "done"].dtype == torch.bool
+    assert data["next", "done"].squeeze(-1).nonzero().squeeze(-1).tolist() == [2, 6, 8]
+    assert data["next", "pixels"][:, 0, 0, 0].tolist() == [1, 2, 2, 4, 5, 6, 6, 8, 8]
+    assert data["frame_index"].tolist() == [0, 1, 2, 0, 1, 2, 3, 0, 1]
+
+
+def test_lerobot_key_map(tmp_path):
+    storage = load_lerobot(_write_lerobot(tmp_path / "ds", "v2.0"), progress=False, next_obs=False,
+                           key_map={"observation.state": "agent_pos", "next.reward": None})
+    keys = set(storage[:].keys(include_nested=True, leaves_only=True))
+    assert "agent_pos" in keys and "state" not in keys and ("next", "reward") not in keys
+
+
+def test_lerobot_video_needs_av(tmp_path):
+    root = _write_lerobot(tmp_path / "ds", "v2.1", video=True)
+    if importlib.util.find_spec("av") is None:
+        with pytest.raises(ImportError, match="pip install av"):
+            load_lerobot(root, progress=False)
+    else:  # with PyAV but without the mp4 files, the missing file is named
+        with pytest.raises(FileNotFoundError, match="episode_000000.mp4"):
+            load_lerobot(root, progress=False)
+
+
+def test_lerobot_bad_layouts(tmp_path):
+    with pytest.raises(FileNotFoundError, match="meta/info.json"):
+        load_lerobot(tmp_path, progress=False)
+    root = _write_lerobot(tmp_path / "a", "v2.1")
+    (root / "data" / "chunk-000" / "episode_000001.parquet").unlink()
+    with pytest.raises(FileNotFoundError, match="episode_000001.parquet"):
+        load_lerobot(root, progress=False)
+    root = _write_lerobot(tmp_path / "b", "v2.1")
+    (root / "meta" / "episodes.jsonl").unlink()
+    with pytest.raises(FileNotFoundError, match="episodes.jsonl"):
+        load_lerobot(root, progress=False)
+    root = _write_lerobot(tmp_path / "c", "v3.0")
+    f = root / "data" / "chunk-000" / "file-001.parquet"
+    pq.write_table(pq.read_table(f).drop_columns(["episode_index"]), f)
+    with pytest.raises(KeyError, match="episode_index"):
+        load_lerobot(root, progress=False)
+    root = _write_lerobot(tmp_path / "d", "v1.6")
+    with pytest.raises(ValueError, match="codebase_version"):
+        load_lerobot(root, progress=False)

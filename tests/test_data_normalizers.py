@@ -1,0 +1,105 @@
+"""Normalisers: statistics, round trips, degenerate dimensions, state_dict, storages."""
+from __future__ import annotations
+
+import pytest
+import torch
+from tensordict import TensorDict
+from torch import nn
+from torchrl.data import LazyTensorStorage, TensorDictReplayBuffer
+
+from awp_rl.data.normalizers import IdentityNormalizer, MinMaxNormalizer, Normalizers, QuantileNormalizer
+
+
+def _data(n=1000, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    return TensorDict(
+        action=torch.rand(n, 2, generator=g) * 512,
+        state=torch.cat([torch.rand(n, 1, generator=g) * 10 - 5, torch.full((n, 1), 3.0)], -1),  # dim 1 constant
+        force=torch.randn(n, 6, generator=g) * torch.tensor([1, 2, 5, 0.1, 0.1, 0.1]),
+        next=TensorDict(force=torch.randn(n, 6, generator=g), batch_size=[n]),
+        batch_size=[n],
+    )
+
+
+def test_minmax_statistics_and_round_trip():
+    data = _data()["action"]
+    norm = MinMaxNormalizer.from_data(data)
+    assert torch.equal(norm.low, data.amin(0)) and torch.equal(norm.high, data.amax(0))
+    y = norm.normalize(data)
+    assert torch.allclose(y.amin(0), torch.full((2,), -1.0)) and torch.allclose(y.amax(0), torch.ones(2))
+    assert torch.allclose(norm.unnormalize(y), data, atol=1e-4)
+    # windows [B, T, D] use the per-dimension statistics
+    assert torch.allclose(norm.normalize(data.reshape(10, 100, 2)), y.reshape(10, 100, 2))
+
+
+def test_quantile_statistics_clip_and_round_trip():
+    force = _data()["force"]
+    norm = QuantileNormalizer.from_data(force)
+    assert torch.allclose(norm.low, torch.quantile(force, 0.01, dim=0), atol=1e-5)
+    assert torch.allclose(norm.high, torch.quantile(force, 0.99, dim=0), atol=1e-5)
+    y = norm.normalize(force)
+    inside = ((y >= -1) & (y <= 1)).float().mean(0)
+    assert (inside > 0.97).all() and (inside < 1.0).all()  # ~98 % inside, outliers beyond
+    assert torch.allclose(norm.unnormalize(y), force, atol=1e-4)
+    clipped = QuantileNormalizer.from_data(force, clip=True).normalize(force)
+    assert clipped.abs().max() <= 1.0
+    with pytest.raises(ValueError, match="q_low"):
+        QuantileNormalizer.from_data(force, q_low=0.9, q_high=0.1)
+
+
+@pytest.mark.parametrize("cls", [MinMaxNormalizer, QuantileNormalizer])
+def test_zero_range_dimension_is_finite(cls):
+    state = _data()["state"]
+    norm = cls.from_data(state)
+    y = norm.normalize(state)
+    assert torch.isfinite(y).all() and (y[:, 1] == 0).all()
+    back = norm.unnormalize(y)
+    assert torch.isfinite(back).all() and torch.allclose(back[:, 1], torch.full((len(state),), 3.0))
+    assert torch.isfinite(norm.unnormalize(torch.randn(5, 2))).all()
+
+
+def test_identity():
+    x = torch.randn(4, 3)
+    norm = IdentityNormalizer.from_data(x)
+    assert norm.normalize(x) is x and norm.unnormalize(x) is x
+
+
+def test_normalizers_from_storage_live_in_a_model_state_dict():
+    data = _data()
+    rb = TensorDictReplayBuffer(storage=LazyTensorStorage(2000))
+    rb.extend(data)
+    spec = {"action": "minmax", "state": "minmax", "force": {"type": "quantile", "clip": True}, ("next", "force"): "quantile"}
+    norms = Normalizers.from_storage(rb, spec)
+    assert isinstance(norms["force"], QuantileNormalizer) and norms["force"].clip
+    out = norms.normalize(data)
+    assert out["action"].min() == -1 and out["action"].max() == 1
+    assert out["force"].abs().max() <= 1 and ("next", "force") in out.keys(include_nested=True)
+    assert not torch.equal(out["next", "force"], data["next", "force"])
+    assert torch.equal(data["action"], rb.storage[:]["action"])  # the input is not modified
+    back = norms.unnormalize(out)
+    assert torch.allclose(back["action"], data["action"], atol=1e-3)
+    assert torch.allclose(norms.normalize(data["state"], key="state"), out["state"])
+
+    class Model(nn.Module):
+        def __init__(self, normalizers):
+            super().__init__()
+            self.normalizers = normalizers
+            self.net = nn.Linear(2, 2)
+
+    sd = Model(norms).state_dict()
+    assert {"normalizers.action.low", "normalizers.force.high", "normalizers.next/force.low"} <= set(sd)
+    fresh = Model(Normalizers.from_spec(spec))
+    fresh.load_state_dict(sd)
+    assert torch.equal(fresh.normalizers["action"].high, norms["action"].high)
+    assert fresh.normalizers["force"].clip
+    assert torch.allclose(fresh.normalizers.normalize(data)["force"], out["force"])
+
+
+def test_errors_name_the_key():
+    data = _data()
+    with pytest.raises(KeyError, match="pixels_wrist"):
+        Normalizers.from_data(data, {"pixels_wrist": "minmax"})
+    with pytest.raises(ValueError, match="zscore"):
+        Normalizers.from_data(data, {"action": "zscore"})
+    with pytest.raises(KeyError, match="force"):
+        Normalizers.from_data(data, {"action": "minmax"}).normalize(data["force"], key="force")

@@ -26,6 +26,7 @@ from einops import rearrange
 from torch import nn
 
 from awp_rl._extras import require
+from awp_rl.modules.tokenizers import Tokenizer, to_unit
 
 # Wan2.1 per-channel latent statistics, as Cosmos-Predict2 (cosmos_predict2/tokenizers/tokenizer.py)
 # and diffusers (AutoencoderKLWan defaults) hold them.
@@ -41,7 +42,7 @@ WAN21_LATENT_STD = (
 _TEMPORAL_PADS = ("repeat", "truncate")
 
 
-class WanVAETokenizer(nn.Module):
+class WanVAETokenizer(Tokenizer):
     """Wan2.1 video VAE as an image-sequence tokenizer: ``encode`` pixels, ``decode`` latents.
 
     Pixels are ``[B, T, 3, H, W]``, either uint8 in 0..255 or floating point in [0, 1]; latents are
@@ -72,6 +73,7 @@ class WanVAETokenizer(nn.Module):
     latent_channels = 16
     spatial_factor = 8
     temporal_factor = 4
+    kind = "wan_vae"
 
     def __init__(
         self,
@@ -116,21 +118,23 @@ class WanVAETokenizer(nn.Module):
         """Number of pixel frames ``decode`` returns for ``num_latent_frames`` latent frames."""
         return 1 + self.temporal_factor * (num_latent_frames - 1)
 
+    def latent_shape(self, t: int, h: int, w: int) -> tuple[int, int, int, int]:
+        """(T_lat, 16, h/8, w/8) of the latents of ``t`` frames of ``h x w`` pixels."""
+        return (self.latent_frames(t), self.latent_channels, h // self.spatial_factor, w // self.spatial_factor)
+
+    def config(self) -> dict[str, Any]:
+        """Rebuilds the architecture with ``make_tokenizer`` (weights travel in the state dict)."""
+        arch = {k: list(v) if isinstance(v, tuple) else v
+                for k, v in self.vae.config.items() if not k.startswith("_")}
+        return {"kind": self.kind, "config": arch, "temporal_pad": self.temporal_pad}
+
     def forward(self, pixels: torch.Tensor) -> torch.Tensor:
         return self.encode(pixels)
 
     def encode(self, pixels: torch.Tensor) -> torch.Tensor:
         """``[B, T, 3, H, W]`` uint8 or [0, 1] float -> normalised latents ``[B, T_lat, 16, H/8, W/8]``."""
-        if pixels.ndim != 5 or pixels.shape[2] != 3:
-            raise ValueError(f"pixels must be [B, T, 3, H, W], got shape {tuple(pixels.shape)}")
-        height, width = pixels.shape[-2:]
-        if height % self.spatial_factor or width % self.spatial_factor:
-            raise ValueError(f"pixel height and width must be multiples of {self.spatial_factor}, got {height}x{width}")
-        if pixels.dtype == torch.uint8:
-            pixels = pixels.float() / 255.0
-        elif not pixels.is_floating_point():
-            raise TypeError(f"pixels must be uint8 or floating point, got {pixels.dtype}")
-        x = rearrange(pixels, "b t c h w -> b c t h w").to(self._vae_dtype()) * 2.0 - 1.0  # [0, 1] -> [-1, 1]
+        self._check(pixels)
+        x = rearrange(to_unit(pixels), "b t c h w -> b c t h w").to(self._vae_dtype()) * 2.0 - 1.0  # [0, 1] -> [-1, 1]
         x = self._fit_length(x)
         mu = self.vae.encode(x).latent_dist.mode()  # [B, 16, T_lat, h, w]
         mean, std = self._stats(mu)

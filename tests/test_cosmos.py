@@ -1,0 +1,305 @@
+"""Cosmos-Predict2 compatibility: key maps, checkpoint loading, the Wan2.1 VAE tokenizer, and
+WorldModelNet against diffusers' CosmosTransformer3DModel at tiny random-init configs."""
+from __future__ import annotations
+
+from types import SimpleNamespace
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+diffusers = pytest.importorskip("diffusers", reason="Cosmos checks need the 'cosmos' extra (diffusers)")
+safetensors_torch = pytest.importorskip("safetensors.torch", reason="Cosmos checks need safetensors")
+
+from awp_rl.modules import cosmos  # noqa: E402
+from awp_rl.modules.cosmos import (  # noqa: E402
+    cosmos_2b_config,
+    cosmos_lora_targets,
+    diffusers_config,
+    diffusers_to_ours,
+    load_cosmos_checkpoint,
+    nvidia_to_ours,
+    ours_to_diffusers,
+    ours_to_nvidia,
+)
+from awp_rl.modules.wan_vae import WAN21_LATENT_MEAN, WAN21_LATENT_STD, WanVAETokenizer  # noqa: E402
+
+TINY_VAE = {"base_dim": 16, "num_res_blocks": 1}
+
+
+def _make_diffusers(seed: int = 0, **overrides):
+    """A tiny random-init CosmosTransformer3DModel (with non-trivial norm weights)."""
+    kwargs = dict(in_channels=17, out_channels=16, num_attention_heads=2, attention_head_dim=24, num_layers=2,
+                  mlp_ratio=4.0, text_embed_dim=16, adaln_lora_dim=8, max_size=(8, 16, 16), patch_size=(1, 2, 2),
+                  rope_scale=(1.0, 3.0, 3.0), concat_padding_mask=True, extra_pos_embed_type=None)
+    kwargs.update(overrides)
+    torch.manual_seed(seed)
+    model = diffusers.CosmosTransformer3DModel(**kwargs).eval()
+    with torch.no_grad():
+        for name, p in model.named_parameters():
+            if name.endswith("norm.weight") or ".norm_q." in name or ".norm_k." in name:
+                p.copy_(1.0 + 0.2 * torch.randn_like(p))
+    for m in model.modules():  # diffusers' QK RMSNorm eps is 1e-5, Cosmos' 1e-6
+        if hasattr(m, "norm_q"):
+            m.norm_q.eps = 1e-6
+            m.norm_k.eps = 1e-6
+    return model
+
+
+def _random_cosmos_state(depth: int = 2, dim: int = 8, seed: int = 0) -> dict[str, torch.Tensor]:
+    """Every Cosmos-Predict2 parameter name (ours) with a random tensor."""
+    g = torch.Generator().manual_seed(seed)
+    names = ["x_embedder.proj.1.weight", "t_embedder.1.linear_1.weight", "t_embedder.1.linear_2.weight",
+             "t_embedding_norm.weight", "final_layer.linear.weight", "final_layer.adaln_modulation.1.weight",
+             "final_layer.adaln_modulation.2.weight"]
+    for i in range(depth):
+        for attn in ("self_attn", "cross_attn"):
+            names += [f"blocks.{i}.{attn}.{p}.weight" for p in ("q_proj", "k_proj", "v_proj", "output_proj",
+                                                                  "q_norm", "k_norm")]
+        names += [f"blocks.{i}.mlp.layer1.weight", f"blocks.{i}.mlp.layer2.weight"]
+        names += [f"blocks.{i}.adaln_modulation_{s}.{j}.weight" for s in ("self_attn", "cross_attn", "mlp")
+                  for j in (1, 2)]
+    return {n: torch.randn(dim, dim, generator=g) for n in names}
+
+
+@pytest.fixture
+def _no_torchvision(monkeypatch):
+    """Stand in for ``torchvision.transforms`` inside diffusers' transformer_cosmos (nearest resize)."""
+    from diffusers.models.transformers import transformer_cosmos
+
+    def resize(x, size, interpolation=None):
+        return F.interpolate(x, size=tuple(size), mode="nearest")
+
+    stub = SimpleNamespace(functional=SimpleNamespace(resize=resize),
+                           InterpolationMode=SimpleNamespace(NEAREST="nearest"))
+    monkeypatch.setattr(transformer_cosmos, "transforms", stub, raising=False)
+
+
+class TestKeyMaps:
+    def test_round_trip_ours_nvidia_diffusers(self):
+        ours = _random_cosmos_state()
+        nvidia = ours_to_nvidia(ours)
+        assert all(k.startswith("net.") for k in nvidia)
+        dif = ours_to_diffusers(nvidia_to_ours(nvidia))
+        back = diffusers_to_ours(dif)
+        assert list(back) == list(ours)
+        assert all(back[k] is ours[k] for k in ours)  # renamed only, never copied or reshaped
+        assert ours_to_nvidia(back) == nvidia
+
+    def test_covers_every_diffusers_parameter(self):
+        model = _make_diffusers(num_layers=2)
+        dif_names = set(model.state_dict())
+        ours = set(_random_cosmos_state(depth=2))
+        assert set(ours_to_diffusers(dict.fromkeys(ours))) == dif_names
+        assert set(diffusers_to_ours(dict.fromkeys(dif_names))) == ours
+
+    def test_nvidia_extras_dropped_and_ema_selected(self):
+        sd = {"net.blocks.0.mlp.layer1.weight": 1, "net_ema.blocks.0.mlp.layer1.weight": 2,
+              "net.pos_embedder.seq": 3, "net.pos_embedder.dim_spatial_range": 4, "net.accum_iteration": 5,
+              "net.blocks.0.self_attn.attn_op._extra_state": 6, "logvar.0.freqs": 7}
+        assert nvidia_to_ours(sd) == {"blocks.0.mlp.layer1.weight": 1}
+        assert nvidia_to_ours(sd, ema=True) == {"blocks.0.mlp.layer1.weight": 2}
+        with pytest.raises(KeyError, match="ema=True"):
+            nvidia_to_ours({"net_ema.t_embedding_norm.weight": 0})
+
+    def test_awp_additions_pass_through(self):
+        sd = {"cond_embedder.state_mlp.0.weight": 0, "view_embed": 1, "t_embedding_norm.weight": 2}
+        dif = ours_to_diffusers(sd)
+        assert dif == {"cond_embedder.state_mlp.0.weight": 0, "view_embed": 1, "time_embed.norm.weight": 2}
+        assert diffusers_to_ours(dif) == sd
+
+    def test_lora_targets(self):
+        names = cosmos_lora_targets(4)
+        assert len(names) == 4 * 2 * 4
+        assert names[0] == "blocks.0.self_attn.q_proj" and names[-1] == "blocks.3.cross_attn.output_proj"
+        with_mlp = cosmos_lora_targets(2, mlp=True, prefix="world_model.")
+        assert "world_model.blocks.1.mlp.layer2" in with_mlp and len(with_mlp) == 2 * 10
+
+
+class TestConfig:
+    def test_2b_config_matches_preset_and_diffusers(self):
+        from awp_rl.modules.config import cosmos_2b_world_model
+
+        cfg = cosmos_2b_config()
+        preset = cosmos_2b_world_model()
+        for name in cosmos.COSMOS_2B:
+            assert getattr(preset, name) == getattr(cfg, name), name
+        dif = diffusers_config(cfg)
+        # the published diffusers conversion config of Cosmos-2.0-Diffusion-2B-Video2World
+        expected = dict(in_channels=17, out_channels=16, num_attention_heads=16, attention_head_dim=128,
+                        num_layers=28, mlp_ratio=4.0, text_embed_dim=1024, adaln_lora_dim=256,
+                        max_size=(128, 240, 240), patch_size=(1, 2, 2), rope_scale=(1.0, 3.0, 3.0),
+                        concat_padding_mask=True, extra_pos_embed_type=None)
+        assert dif == expected
+
+    def test_2b_parameter_count_on_meta(self):
+        from awp_rl.modules.world_model import WorldModelNet
+
+        with torch.device("meta"):
+            net = WorldModelNet(cosmos_2b_config())
+        cosmos_params = sum(p.numel() for n, p in net.named_parameters() if not n.startswith(cosmos.AWP_ADDITIONS))
+        assert cosmos_params == cosmos.COSMOS_2B_PARAMETERS
+        assert net.x_embedder.proj[1].weight.shape == (2048, 72)
+
+
+class TestLoad:
+    def _net(self, text_dim=16):
+        from awp_rl.modules.config import StreamConfig
+        from awp_rl.modules.world_model import WorldModelNet
+
+        cfg = StreamConfig(dim=48, depth=2, num_heads=2, head_dim=24, adaln_lora_dim=8, in_channels=16,
+                           out_channels=16, text_dim=text_dim, state_dim=3, rope_scale=(1.0, 3.0, 3.0),
+                           max_size=(8, 8, 8))
+        return WorldModelNet(cfg)
+
+    def _assert_loaded(self, net, ref_ours):
+        own = net.state_dict()
+        for k, v in ref_ours.items():
+            assert torch.equal(own[k], v), k
+
+    def test_nvidia_pt_nested(self, tmp_path):
+        net, ref = self._net(), diffusers_to_ours(_make_diffusers(seed=1).state_dict())
+        sd = {"model": {**ours_to_nvidia(ref), "net.pos_embedder.seq": torch.arange(4.0),
+                        **ours_to_nvidia({k: torch.zeros_like(v) for k, v in ref.items()}, prefix="net_ema.")}}
+        torch.save(sd, tmp_path / "model.pt")
+        result = load_cosmos_checkpoint(net, tmp_path / "model.pt")
+        assert result.format == "nvidia" and not result.unexpected
+        assert all(k.startswith(cosmos.AWP_ADDITIONS) for k in result.missing) and result.missing
+        self._assert_loaded(net, ref)
+
+    def test_diffusers_folder_sharded(self, tmp_path):
+        net, model = self._net(), _make_diffusers(seed=2)
+        folder = tmp_path / "pipe" / "transformer"
+        model.save_pretrained(folder, max_shard_size="20KB")
+        assert list(folder.glob("*.index.json")), "expected a sharded checkpoint"
+        result = load_cosmos_checkpoint(net, tmp_path / "pipe")
+        assert result.format == "diffusers"
+        self._assert_loaded(net, diffusers_to_ours(model.state_dict()))
+
+    def test_diffusers_config_mismatch_is_reported(self, tmp_path):
+        model = _make_diffusers(seed=2, rope_scale=(1.0, 2.0, 2.0))  # same shapes, other RoPE
+        model.save_pretrained(tmp_path)
+        with pytest.raises(RuntimeError, match=r"rope_scale: \(1\.0, 2\.0, 2\.0\) vs \(1\.0, 3\.0, 3\.0\)"):
+            load_cosmos_checkpoint(self._net(), tmp_path)
+
+    def test_strict_lists_missing_and_unexpected(self, tmp_path):
+        net = self._net()
+        ref = diffusers_to_ours(_make_diffusers(seed=3).state_dict())
+        ref.pop("blocks.1.mlp.layer2.weight")
+        ref["blocks.0.extra.weight"] = torch.zeros(1)
+        safetensors_torch.save_file(ref, str(tmp_path / "w.safetensors"))
+        expected = r"(?s)missing.*blocks\.1\.mlp\.layer2\.weight.*unexpected.*blocks\.0\.extra"
+        with pytest.raises(RuntimeError, match=expected):
+            load_cosmos_checkpoint(net, tmp_path / "w.safetensors")
+        result = load_cosmos_checkpoint(net, tmp_path / "w.safetensors", strict=False)
+        assert "blocks.1.mlp.layer2.weight" in result.missing and result.unexpected == ["blocks.0.extra.weight"]
+
+
+class TestWanVAETokenizer:
+    def test_encode_decode_shapes_and_normalisation(self):
+        torch.manual_seed(0)
+        tok = WanVAETokenizer(config=TINY_VAE)
+        assert (tok.latent_channels, tok.spatial_factor, tok.temporal_factor) == (16, 8, 4)
+        assert tuple(tok.vae.config.latents_mean) == WAN21_LATENT_MEAN
+        assert tuple(tok.vae.config.latents_std) == WAN21_LATENT_STD
+        pixels = torch.randint(0, 256, (1, 5, 3, 16, 24), dtype=torch.uint8)
+        with torch.no_grad():
+            z = tok.encode(pixels)
+            assert z.shape == (1, 2, 16, 2, 3)
+            # normalisation: z = (mu - mean) / std with mu the posterior mean of the [-1, 1] video
+            x = pixels.permute(0, 2, 1, 3, 4).float() / 127.5 - 1.0
+            mu = tok.vae.encode(x).latent_dist.mode()
+            mean = torch.tensor(WAN21_LATENT_MEAN).view(1, 16, 1, 1, 1)
+            std = torch.tensor(WAN21_LATENT_STD).view(1, 16, 1, 1, 1)
+            torch.testing.assert_close(z, ((mu - mean) / std).permute(0, 2, 1, 3, 4), rtol=1e-5, atol=1e-5)
+            # float [0, 1] input is the same video as uint8 / 255
+            torch.testing.assert_close(tok.encode(pixels.float() / 255.0), z)
+            out = tok.decode(z)
+            assert out.shape == (1, 5, 3, 16, 24)
+            assert out.min() >= 0.0 and out.max() <= 1.0
+            ref = tok.vae.decode(z.permute(0, 2, 1, 3, 4) * std + mean).sample
+            torch.testing.assert_close(out, ((ref + 1) / 2).clamp(0, 1).permute(0, 2, 1, 3, 4))
+
+    def test_lengths_not_one_plus_4k(self):
+        torch.manual_seed(0)
+        vae = diffusers.AutoencoderKLWan(**TINY_VAE)
+        pixels = torch.rand(1, 3, 3, 8, 8)
+        with torch.no_grad():
+            rep = WanVAETokenizer(vae=vae)
+            z = rep.encode(pixels)  # 3 frames -> padded to 5 by repeating the last one
+            assert z.shape[1] == rep.latent_frames(3) == 2
+            padded = torch.cat([pixels, pixels[:, -1:].expand(-1, 2, -1, -1, -1)], dim=1)
+            torch.testing.assert_close(z, rep.encode(padded))
+            assert rep.decode(z, num_frames=3).shape[1] == 3
+            trunc = WanVAETokenizer(vae=vae, temporal_pad="truncate")
+            assert trunc.encode(pixels).shape[1] == trunc.latent_frames(3) == 1
+        assert rep.latent_shape(9, 16, 24) == (3, 16, 2, 3) and rep.pixel_frames(3) == 9
+
+    def test_config_rebuilds_the_architecture(self):
+        from awp_rl.modules.tokenizers import make_tokenizer
+
+        tok = WanVAETokenizer(config=TINY_VAE)
+        twin = make_tokenizer(tok.config())
+        assert isinstance(twin, WanVAETokenizer)
+        twin.load_state_dict(tok.state_dict())  # strict: same architecture, same parameter names
+        assert torch.equal(twin.vae.decoder.conv_out.weight, tok.vae.decoder.conv_out.weight)
+        assert twin.config() == tok.config()
+
+    def test_rejects_bad_input(self):
+        tok = WanVAETokenizer(config=TINY_VAE)
+        with pytest.raises(ValueError, match="divisible by 8"):
+            tok.encode(torch.rand(1, 1, 3, 12, 16))
+        with pytest.raises(ValueError, match=r"\[B, T, 3, H, W\]"):
+            tok.encode(torch.rand(1, 3, 16, 16))
+        with pytest.raises(ValueError, match="Wan2.1-shaped"):
+            WanVAETokenizer(config={**TINY_VAE, "z_dim": 8})
+
+
+# (diffusers kwargs, B, T, H, W, condition frames, nonzero padding mask)
+PARITY_CASES = {
+    "base": (dict(), 2, 3, 4, 6, 1, False),
+    "two_cond_frames_asym_rope": (dict(num_attention_heads=4, attention_head_dim=16, num_layers=3,
+                                       rope_scale=(0.8, 2.0, 3.0)), 1, 4, 6, 4, 2, False),
+    "padding_mask_wide_heads": (dict(attention_head_dim=32, rope_scale=(2.0, 1.0, 4.0), text_embed_dim=8,
+                                     mlp_ratio=2.0), 2, 2, 8, 2, 1, True),
+}
+
+
+@pytest.mark.usefixtures("_no_torchvision")
+@pytest.mark.parametrize("case", list(PARITY_CASES))
+def test_world_model_matches_diffusers(case):
+    from awp_rl.modules.config import StreamConfig
+    from awp_rl.modules.world_model import WorldModelNet
+
+    overrides, b, tt, h, w, n_cond, use_padding = PARITY_CASES[case]
+    ref = _make_diffusers(seed=4, **overrides)
+    c = ref.config
+    cfg = StreamConfig(dim=c.num_attention_heads * c.attention_head_dim, depth=c.num_layers,
+                       num_heads=c.num_attention_heads, head_dim=c.attention_head_dim, mlp_ratio=c.mlp_ratio,
+                       adaln_lora_dim=c.adaln_lora_dim, in_channels=c.in_channels - 1, out_channels=c.out_channels,
+                       patch_size=tuple(c.patch_size), rope_scale=tuple(c.rope_scale),
+                       max_size=tuple(m // p for m, p in zip(c.max_size, c.patch_size)), text_dim=c.text_embed_dim,
+                       concat_padding_mask=True, qk_norm_eps=1e-6)
+    assert diffusers_config(cfg) == {k: (tuple(v) if isinstance(v, list) else v)
+                                      for k, v in c.items() if k in diffusers_config(cfg)}
+    net = WorldModelNet(cfg).eval()
+    result = net.load_state_dict(diffusers_to_ours(ref.state_dict()), strict=False)
+    assert not result.unexpected_keys
+    assert all(k.startswith(cosmos.AWP_ADDITIONS) for k in result.missing_keys)
+
+    g = torch.Generator().manual_seed(5)
+    x = torch.randn(b, 16, tt, h, w, generator=g)
+    cond = torch.zeros(b, tt)
+    cond[:, :n_cond] = 1.0
+    t = torch.rand(b, tt, generator=g) * (1 - cond) + 1e-4 * cond  # per-frame flow time
+    text = torch.randn(b, 5, c.text_embed_dim, generator=g)
+    padding = (torch.rand(1, 1, 8 * h, 8 * w, generator=g) > 0.5).float() if use_padding else torch.zeros(1, 1, h, w)
+    with torch.no_grad():
+        expected = ref(hidden_states=x, timestep=t[:, None, :, None, None], encoder_hidden_states=text, fps=None,
+                       condition_mask=cond[:, None, :, None, None].expand(b, 1, tt, h, w), padding_mask=padding,
+                       return_dict=False)[0]
+        got = net.forward_video(x, t, condition_mask_B_T=cond, crossattn_emb=text, padding_mask=padding)
+    assert got.shape == expected.shape == (b, 16, tt, h, w)
+    diff = (got - expected).abs().max().item()
+    print(f"{case}: max |diff| = {diff:.3e}")
+    assert diff <= 1e-5, f"{case}: max |diff| {diff:.3e}"

@@ -85,6 +85,8 @@ def test_collect_layout_and_alignment(tmp_path):
     assert meta["n_episodes"] == 3 and meta["seeds"] == [10, 11, 12] and meta["episode_lengths"] == lengths
     reopened = load_demonstrations(tmp_path / "demos")
     assert torch.equal(reopened[:]["pixels"], data["pixels"])
+    in_memory = load_demonstrations(tmp_path / "demos", in_memory=True)[:]
+    assert (in_memory == data).all() and not in_memory.is_memmap()
     assert not (tmp_path / "demos.partial").exists()
 
 

@@ -138,13 +138,14 @@ def collect_demonstrations(
     return storage
 
 
-def load_demonstrations(path: str | os.PathLike) -> TensorStorage:
+def load_demonstrations(path: str | os.PathLike, in_memory: bool = False) -> TensorStorage:
     """Open a dataset made by :func:`collect_demonstrations` or a loader of :mod:`awp_rl.data.loaders`.
 
     Returns a memory-mapped :class:`~torchrl.data.TensorStorage`; its metadata (episode count,
     seeds, env kwargs, episode lengths) is in ``awp_rl.data.storage.read_metadata(path)``.
+    ``in_memory=True`` reads it into RAM once (faster random window reads for datasets that fit).
     """
-    return read_steps(path)
+    return read_steps(path, in_memory=in_memory)
 
 
 def _episode_name(i: int) -> str:

@@ -122,10 +122,11 @@ def write_steps(
     return read_steps(path)
 
 
-def read_steps(path: str | os.PathLike) -> TensorStorage:
+def read_steps(path: str | os.PathLike, in_memory: bool = False) -> TensorStorage:
     """Open a dataset written by :func:`write_steps` as a memory-mapped TensorStorage.
 
-    Nothing is copied into memory: indexing the storage reads the memmap files.
+    Nothing is copied into memory: indexing the storage reads the memmap files. With
+    ``in_memory=True`` the data is read into RAM once (faster random window reads).
 
     >>> import tempfile
     >>> td = TensorDict({"episode": torch.tensor([0, 0, 1]), "action": torch.zeros(3, 2)}, [3])
@@ -144,6 +145,8 @@ def read_steps(path: str | os.PathLike) -> TensorStorage:
     if meta.get("format") != FORMAT:
         raise ValueError(f"{meta_file} has format {meta.get('format')!r}, expected {FORMAT!r}")
     data = TensorDict.load_memmap(data_dir)
+    if in_memory:
+        data = data.clone()  # plain tensors
     return TensorStorage(data)
 
 

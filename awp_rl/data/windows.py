@@ -164,6 +164,9 @@ class WindowSampler:
         """
         storage = self._storage()
         data = storage_data(storage)
+        if getattr(storage, "ndim", 1) != 1:
+            raise ValueError(f"windows need a 1-dimensional (step-level) storage, got ndim={storage.ndim}; "
+                             "flatten batched collector output before extending the buffer")
         if self.traj_key not in data.keys(include_nested=True):
             raise KeyError(
                 f"the storage has no trajectory key {self.traj_key!r}; available keys: "
@@ -220,9 +223,11 @@ class WindowSampler:
 
         out = TensorDict(batch_size=[flat.shape[0]])
         for src in plan.sources:
-            out.set(src.out_key, data.get(src.key)[positions(src.offsets)])  # [B, T, ...]
+            value, pos = data.get(src.key), positions(src.offsets)  # pos: [B, T]
+            # index_select on the flat positions is ~2x faster than fancy indexing on memmaps
+            out.set(src.out_key, value.index_select(0, pos.reshape(-1)).reshape(*pos.shape, *value.shape[1:]))
         for key in plan.static:
-            out.set(key, data.get(key)[centre % n_positions])
+            out.set(key, data.get(key).index_select(0, centre % n_positions))
         action_pos = centre[:, None] + torch.arange(self.horizon)[None, :]
         out.set("action_is_pad", action_pos > last[:, None])  # [B, T_a]
         out.set("episode", data.get(self.traj_key)[centre % n_positions].reshape(-1).to(torch.int64))

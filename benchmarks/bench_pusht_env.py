@@ -27,6 +27,21 @@ def bench(shift: str | None, steps: int, image_size: int, history: int) -> float
     return steps / elapsed
 
 
+def bench_raw_gym(steps: int, image_size: int) -> float:
+    """gym-pusht alone (pixels at ``image_size``), the floor under the TorchRL stack."""
+    from gym_pusht.envs.pusht import PushTEnv as GymPushT
+
+    env = GymPushT(obs_type="pixels", observation_width=image_size, observation_height=image_size)
+    env.reset(seed=0)
+    actions = (torch.rand(steps, 2, generator=torch.Generator().manual_seed(0)) * 512).double().numpy()
+    start = time.perf_counter()
+    for action in actions:
+        _, _, terminated, _, _ = env.step(action)
+        if terminated:
+            env.reset()
+    return steps / (time.perf_counter() - start)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--steps", type=int, default=500)
@@ -38,6 +53,7 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     print(f"PushT pixels {args.image_size}², history {args.history}, {args.steps} random steps, "
           f"{args.threads} torch thread(s)")
+    print(f"  raw gym-pusht    {bench_raw_gym(args.steps, args.image_size):8.1f} steps/s")
     for name in args.shifts:
         rate = bench(None if name == "none" else name, args.steps, args.image_size, args.history)
         print(f"  shift={name:<8s} {rate:8.1f} steps/s")

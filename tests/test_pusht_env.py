@@ -179,11 +179,19 @@ class TestSimState:
         np.testing.assert_array_equal(runs[0], runs[1])
         assert np.linalg.norm(runs[0][:2] - [90.0, 90.0]) < 40.0  # the agent followed its targets
 
-    def test_set_rejects_bad_shape(self):
+    def test_set_rejects_bad_state(self):
         env = make_pusht_env(obs_keys=("state",), seed=0)
         env.reset()
         with pytest.raises(ValueError, match="shape"):
             set_sim_state(env, np.zeros(5))
+        with pytest.raises(ValueError, match="finite"):
+            set_sim_state(env, np.full(10, np.nan))
+
+    def test_unwrapped_is_the_gym_env(self):
+        # gymnasium-style helpers that read ``env.unwrapped`` work on the TorchRL env too
+        env = make_pusht_env(obs_keys=("state",), seed=0)
+        env.reset()
+        assert env.unwrapped is unwrap_pusht(env) is env.base_env.gym_env
 
     def test_needs_a_reset_first(self):
         with pytest.raises(RuntimeError, match="reset"):

@@ -260,9 +260,9 @@ class TestTextures:
             make_texture("marble", 8, 8, np.random.default_rng(0))
 
 
-def test_parallel_env_smoke():
+def _parallel_smoke(mp_start_method: str) -> None:
     factory = functools.partial(make_pusht_env, image_size=32, shift="texture")
-    env = ParallelEnv(2, factory, mp_start_method="fork")  # fork: no re-import in workers
+    env = ParallelEnv(2, factory, mp_start_method=mp_start_method)
     try:
         env.set_seed(0)
         td = env.rollout(2)
@@ -273,3 +273,12 @@ def test_parallel_env_smoke():
         assert not torch.equal(corner[0], corner[1])
     finally:
         env.close()
+
+
+def test_parallel_env_smoke():
+    _parallel_smoke("fork")  # fork: the workers skip re-importing torch (fast)
+
+
+@pytest.mark.slow
+def test_parallel_env_spawn():
+    _parallel_smoke("spawn")  # torchrl's default start method: the factory is pickled

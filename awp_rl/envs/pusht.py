@@ -58,6 +58,7 @@ __all__ = [
     "set_sim_state",
     "block_coverage",
     "unwrap_pusht",
+    "LayerRenderer",
 ]
 
 OBS_KEYS = ("pixels", "state", "block_pose")
@@ -94,11 +95,7 @@ def unwrap_pusht(env):
     >>> unwrap_pusht(make_pusht_env(obs_keys=("state",))).__class__.__name__
     'PushTEnv'
     """
-    if isinstance(env, TransformedEnv):
-        env = env.base_env
-    if isinstance(env, PushTEnv):
-        env = env.gym_env
-    env = getattr(env, "unwrapped", env)
+    env = getattr(env, "unwrapped", env)  # TransformedEnv -> PushTEnv -> gym env; gym wrappers
     if not isinstance(env, _gym_pusht().PushTEnv):
         raise TypeError(
             f"expected a PushT env (gym-pusht PushTEnv or awp_rl PushTEnv), got {type(env).__name__}"
@@ -143,8 +140,11 @@ def set_sim_state(env, state: Sequence[float] | np.ndarray) -> None:
     True
     """
     state = np.asarray(state, dtype=np.float64)
-    if state.shape != (len(SIM_STATE_FIELDS),):
-        raise ValueError(f"sim state must have shape ({len(SIM_STATE_FIELDS)},), got {state.shape}")
+    if state.shape != (len(SIM_STATE_FIELDS),) or not np.isfinite(state).all():
+        raise ValueError(
+            f"sim state must be {len(SIM_STATE_FIELDS)} finite floats laid out as {SIM_STATE_FIELDS}, "
+            f"got shape {state.shape}"
+        )
     gym_env = _reset_pusht(env)
     agent, block = gym_env.agent, gym_env.block
     agent.position = (state[0], state[1])
@@ -176,53 +176,58 @@ def block_coverage(env) -> float:
     return float(goal.intersection(block).area / goal.area)
 
 
-def _layer_draw_options(surface, gym_env):
-    """A gym-pusht ``DrawOptions`` that paints every shape in its layer's label colour."""
-    from gym_pusht.envs.pymunk_override import DrawOptions
-    from pymunk.space_debug_draw_options import SpaceDebugColor
-
-    class _LabelDrawOptions(DrawOptions):
-        def color_for_shape(self, shape):
-            if shape.body is gym_env.block:
-                return SpaceDebugColor(*_LABEL["block"])
-            if shape.body is gym_env.agent:
-                return SpaceDebugColor(*_LABEL["agent"])
-            return SpaceDebugColor(*_LABEL["other"])
-
-        def draw_segment(self, a, b, color):
-            # gym-pusht anti-aliases these contact markers; label them, aliased, as "other"
-            import pygame
-
-            pygame.draw.line(self.surface, _LABEL["other"], (round(a[0]), round(a[1])),
-                             (round(b[0]), round(b[1])), 2)
-
-    options = _LabelDrawOptions(surface)
-    options.collision_point_color = SpaceDebugColor(*_LABEL["other"])
-    return options
-
-
-def render_layers(gym_env, width: int, height: int) -> np.ndarray:
+class LayerRenderer:
     """Second render of the scene in label colours -> uint8 ``[4, H, W]`` layer coverage ×255.
 
     It replays gym-pusht's ``_draw`` (goal polygons, then ``space.debug_draw``) on an RGBA canvas
-    with one channel per layer, then resizes it with the same ``cv2.resize`` as the image, so the
-    soft edges match the image's resampling (channels in :data:`LAYER_NAMES` order).
-    """
-    import cv2
-    import pygame
-    import pymunk.pygame_util
+    with one channel per layer (:data:`LAYER_NAMES`), then resizes it with the same ``cv2.resize``
+    as the image, so the soft edges match the image's resampling. The canvas is reused between
+    frames (a fresh 512² surface per frame costs more than the drawing).
 
-    surface = pygame.Surface((int(WORKSPACE), int(WORKSPACE)), pygame.SRCALPHA, 32)
-    surface.fill(_LABEL["background"])
-    goal_body = gym_env.get_goal_pose_body(gym_env.goal_pose)
-    for shape in gym_env.block.shapes:
-        points = [pymunk.pygame_util.to_pygame(goal_body.local_to_world(v), surface)
-                  for v in shape.get_vertices()]
-        pygame.draw.polygon(surface, _LABEL["goal"], points + [points[0]])
-    gym_env.space.debug_draw(_layer_draw_options(surface, gym_env))
-    rgba = np.frombuffer(pygame.image.tobytes(surface, "RGBA"), np.uint8).reshape(512, 512, 4)
-    small = cv2.resize(rgba, (width, height))  # [H, W, 4], same interpolation as gym-pusht
-    return np.ascontiguousarray(small.transpose(2, 0, 1)[list(_LAYER_OF_CHANNEL)])
+    >>> env = PushTEnv(image_size=32); _ = env.set_seed(0); _ = env.reset()
+    >>> LayerRenderer(32, 32)(env.unwrapped).shape
+    (4, 32, 32)
+    """
+
+    def __init__(self, width: int, height: int):
+        import pygame
+        from gym_pusht.envs.pymunk_override import DrawOptions
+        from pymunk.space_debug_draw_options import SpaceDebugColor
+
+        self.size = (int(width), int(height))
+        self.surface = pygame.Surface((int(WORKSPACE), int(WORKSPACE)), pygame.SRCALPHA, 32)
+        renderer = self
+
+        class _LabelDrawOptions(DrawOptions):
+            def color_for_shape(self, shape):
+                return SpaceDebugColor(*_LABEL[renderer.labels.get(shape.body, "other")])
+
+            def draw_segment(self, a, b, color):
+                # gym-pusht anti-aliases these contact markers; label them, aliased, as "other"
+                pygame.draw.line(self.surface, _LABEL["other"], (round(a[0]), round(a[1])),
+                                 (round(b[0]), round(b[1])), 2)
+
+        self.options = _LabelDrawOptions(self.surface)
+        self.options.collision_point_color = SpaceDebugColor(*_LABEL["other"])
+        self.labels: dict = {}
+
+    def __call__(self, gym_env) -> np.ndarray:
+        import cv2
+        import pygame
+        import pymunk.pygame_util
+
+        self.labels = {gym_env.block: "block", gym_env.agent: "agent"}
+        surface = self.surface
+        surface.fill(_LABEL["background"])
+        goal_body = gym_env.get_goal_pose_body(gym_env.goal_pose)
+        for shape in gym_env.block.shapes:
+            points = [pymunk.pygame_util.to_pygame(goal_body.local_to_world(v), surface)
+                      for v in shape.get_vertices()]
+            pygame.draw.polygon(surface, _LABEL["goal"], points + [points[0]])
+        gym_env.space.debug_draw(self.options)
+        rgba = np.frombuffer(pygame.image.tobytes(surface, "RGBA"), np.uint8).reshape(512, 512, 4)
+        small = cv2.resize(rgba, self.size)  # [H, W, 4], same interpolation as gym-pusht
+        return np.ascontiguousarray(small.transpose(2, 0, 1)[list(_LAYER_OF_CHANNEL)])  # [4, H, W]
 
 
 class PushTEnv(EnvBase):
@@ -261,6 +266,7 @@ class PushTEnv(EnvBase):
         self.image_size = int(image_size)
         self.obs_keys = obs_keys
         self.render_layers = bool(render_layers)
+        self._layer_renderer: LayerRenderer | None = None
         self.gym_env = _gym_pusht().PushTEnv(
             obs_type="pixels" if "pixels" in obs_keys else "state",
             render_mode="rgb_array",
@@ -273,6 +279,11 @@ class PushTEnv(EnvBase):
         self.seed_calls = 0
         self._pending_seed: int | None = None
         self._make_specs()
+
+    @property
+    def unwrapped(self):
+        """The gym-pusht env, as gymnasium's ``env.unwrapped`` (also reachable from a TransformedEnv)."""
+        return self.gym_env
 
     def _make_specs(self) -> None:
         size = self.image_size
@@ -311,7 +322,9 @@ class PushTEnv(EnvBase):
             # [H, W, 3] -> [3, H, W]
             out["pixels"] = torch.from_numpy(np.ascontiguousarray(pixels.transpose(2, 0, 1))).to(dev)
         if self.render_layers:
-            layers = render_layers(gym_env, self.image_size, self.image_size)
+            if self._layer_renderer is None:
+                self._layer_renderer = LayerRenderer(self.image_size, self.image_size)
+            layers = self._layer_renderer(gym_env)
             out["pixels_layers"] = torch.from_numpy(layers).to(dev)
         if "state" in self.obs_keys:
             out["state"] = torch.tensor(tuple(gym_env.agent.position), dtype=torch.float32, device=dev)

@@ -241,3 +241,14 @@ class Normalizers(nn.ModuleDict):
             if k in present:
                 out.set(k, getattr(module, method)(data.get(k)))
         return out
+
+    def spec(self) -> dict[str, dict]:
+        """The ``from_spec`` argument that rebuilds these normalisers (without statistics)."""
+        kinds = {cls: name for name, cls in NORMALIZERS.items()}
+        out = {}
+        for name, module in self.items():
+            kind = kinds.get(type(module))
+            if kind is None:
+                raise TypeError(f"normaliser {name!r} of type {type(module).__name__} has no registered kind")
+            out[name] = {"type": kind, "clip": bool(getattr(module, "clip", False))}
+        return out

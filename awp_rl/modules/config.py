@@ -158,12 +158,9 @@ def _small(latent_channels: int, action_dim: int, force_dim: int, state_dim: int
 
 def cosmos_2b_world_model(state_dim: int | None = None, text_pool_dim: int | None = None) -> StreamConfig:
     """The Cosmos-Predict2-2B Video2World DiT (REFERENCE.md §2): 1,956,413,440 parameters."""
-    return StreamConfig(
-        dim=2048, depth=28, num_heads=16, head_dim=128, mlp_ratio=4.0, adaln_lora_dim=256,
-        in_channels=16, out_channels=16, patch_size=(1, 2, 2), rope_scale=(1.0, 3.0, 3.0),
-        max_size=(128, 120, 120), text_dim=1024, state_dim=state_dim, text_pool_dim=text_pool_dim,
-        timestep_scale=1.0, concat_padding_mask=True,
-    )
+    from awp_rl.modules.cosmos import cosmos_2b_config
+
+    return cosmos_2b_config(state_dim=state_dim, text_pool_dim=text_pool_dim)
 
 
 def _paper(latent_channels: int, action_dim: int, force_dim: int, state_dim: int | None,

@@ -147,7 +147,11 @@ class AdaWorldPolicy(TensorDictModuleBase):
         self.horizons = horizons or Horizons()
         self.fusion = fusion
         self.num_steps = num_steps
-        self.normalizers = normalizers if normalizers is not None else nn.ModuleDict()
+        if normalizers is None:
+            from awp_rl.data.normalizers import Normalizers
+
+            normalizers = Normalizers()
+        self.normalizers = normalizers
         self.keys = keys or AWPKeys()
         self.t_known = t_known
         self.known_attends_known = known_attends_known
@@ -198,12 +202,17 @@ class AdaWorldPolicy(TensorDictModuleBase):
             "keys": asdict(self.keys),
             "t_known": self.t_known,
             "known_attends_known": self.known_attends_known,
-            "normalizers": {k: getattr(v, "kind", type(v).__name__) for k, v in self.normalizers.items()},
+            "normalizers": self.normalizers.spec() if hasattr(self.normalizers, "spec") else {},
         }
 
     @classmethod
     def from_config(cls, config: dict[str, Any], normalizers: nn.ModuleDict | None = None) -> "AdaWorldPolicy":
+        """Rebuild from :meth:`config` (weights and normaliser statistics come from a state dict)."""
+        from awp_rl.data.normalizers import Normalizers
         from awp_rl.modules.tokenizers import make_tokenizer
+
+        if normalizers is None:
+            normalizers = Normalizers.from_spec(config.get("normalizers") or {})
 
         streams = config["streams"]
         mods = {
@@ -280,12 +289,13 @@ class AdaWorldPolicy(TensorDictModuleBase):
         return x[:, -steps:] if history else x[:, :steps]
 
     @torch.no_grad()
-    def encode(self, td: TensorDictBase, future: bool = False, batch: int | None = None) -> torch.Tensor:
+    def encode(self, td: TensorDictBase, future: bool = False, batch: int | None = None,
+               keys: AWPKeys | None = None) -> torch.Tensor:
         """Latents of the history frames (or of the future frames under ``("next", view)``): [B, V, T, C, h, w]."""
         batch = batch if batch is not None else max(1, td.batch_size.numel())
         h = self.horizons
         lat = []
-        for view in self.keys.views:
+        for view in (keys or self.keys).views:
             key = ("next", view) if future else view
             frames = self._frames(td, key, h.future_frames if future else h.history, batch, history=not future)
             lat.append(self.tokenizer.encode(frames.to(self._device())))
@@ -294,18 +304,19 @@ class AdaWorldPolicy(TensorDictModuleBase):
     def _device(self) -> torch.device:
         return next(self.parameters()).device
 
-    def prepare(self, td: TensorDictBase, *, future: bool = False, action: bool = False) -> Prepared:
+    def prepare(self, td: TensorDictBase, *, future: bool = False, action: bool = False,
+                keys: AWPKeys | None = None) -> Prepared:
         """Read history (and, if asked, the action chunk and the future) from ``td`` in model space."""
         if td.batch_dims > 1:
             raise ValueError(f"AdaWorldPolicy: expected a tensordict with at most one batch dim, got batch_size {tuple(td.batch_size)}")
         b = max(1, td.batch_size.numel())
-        h, k = self.horizons, self.keys
+        h, k = self.horizons, keys or self.keys
         p = Prepared(batch=b)
         dev = self._device()
         if self.has("world_model"):
-            p.latents = self.encode(td, batch=b)
+            p.latents = self.encode(td, batch=b, keys=k)
             if future:
-                p.future_latents = self.encode(td, future=True, batch=b)
+                p.future_latents = self.encode(td, future=True, batch=b, keys=k)
         if self._uses_state():
             state_dim = next(self.net(n).cfg.state_dim for n in self.stream_names() if self.net(n).cfg.state_dim)
             p.state = self._norm("state", self._seq(td, k.state, 1, state_dim, "history (last state)", b)[:, -1]).to(dev)
@@ -327,7 +338,8 @@ class AdaWorldPolicy(TensorDictModuleBase):
 
     # -- flows of the two modes ----------------------------------------------------------------
     def flow(self, p: Prepared, mode: str) -> Flow:
-        """Token layout of a mode: ``{stream: (x, mask)}`` with clean known entries and zero targets.
+        """Token layout of a mode: ``{stream: (x, mask)}``: clean known entries; targets hold the
+        data when ``p`` has it (training) and zeros otherwise (sampling replaces them by noise).
 
         Mode ``"act"``: history latents/force known, action = target (future frames absent, so
         they take no part). Mode ``"imagine"``: history and action known, future latents/force = targets.
@@ -353,8 +365,9 @@ class AdaWorldPolicy(TensorDictModuleBase):
                 flow["world_model"] = (torch.cat([hist, fut.to(hist.dtype)], dim=2), mask)
         if self.has("action"):
             a_dim = self.net("action").cfg.in_channels
-            if mode == "act":
-                flow["action"] = (torch.zeros(b, h.horizon, a_dim, device=dev), torch.zeros(b, h.horizon, device=dev))
+            if mode == "act":  # targets: the demonstrated chunk when given (training), else zeros (sampling)
+                x = p.action if p.action is not None else torch.zeros(b, h.horizon, a_dim, device=dev)
+                flow["action"] = (x, torch.zeros(b, h.horizon, device=dev))
             else:
                 if p.action is None:
                     raise KeyError(f"mode 'imagine' needs the action chunk under {self.keys.action!r}")

@@ -11,8 +11,8 @@ import torch
 
 def _axis_freqs(dim: int, ratio: float, device=None) -> torch.Tensor:
     theta = 10000.0 * ratio ** (dim / (dim - 2)) if dim > 2 else 10000.0
-    exponents = torch.arange(0, dim, 2, device=device, dtype=torch.float64)[: dim // 2] / dim
-    return (1.0 / theta**exponents).float()  # [dim // 2]
+    exponents = torch.arange(0, dim, 2, device=device, dtype=torch.float32)[: dim // 2] / dim
+    return 1.0 / theta**exponents  # [dim // 2], float32 as Cosmos computes it
 
 
 def rope_1d(n: int, head_dim: int, offset: int = 0, device=None) -> tuple[torch.Tensor, torch.Tensor]:

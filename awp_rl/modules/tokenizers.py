@@ -183,7 +183,7 @@ def make_tokenizer(config: dict[str, Any]) -> Tokenizer:
     if kind == "wan_vae":
         from awp_rl.modules.wan_vae import WanVAETokenizer
 
-        return WanVAETokenizer(config=config.get("config"))
+        return WanVAETokenizer(**{k: config[k] for k in ("config", "pretrained_path", "temporal_pad") if k in config})
     if kind not in TOKENIZERS:
         raise ValueError(f"unknown tokenizer kind {kind!r}; expected one of {sorted(TOKENIZERS) + ['wan_vae']}")
     return TOKENIZERS[kind](**config)

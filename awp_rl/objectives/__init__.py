@@ -1,1 +1,4 @@
-"""objectives."""
+"""Training objectives."""
+from awp_rl.objectives.awp_loss import AWPLoss
+
+__all__ = ["AWPLoss"]

@@ -1,0 +1,115 @@
+"""Checkpoints: config + weights + normalisers in one file, written atomically.
+
+A checkpoint is a ``torch.save`` dict ``{"format", "version", "config", "state_dict", "extra"}``
+loadable with ``weights_only=True``. Writing goes to a temporary file in the same folder, is
+flushed to disk, then renamed over the target, so an interrupted save never leaves a half-written
+checkpoint (the previous one stays intact).
+"""
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from awp_rl.modules.policy import AdaWorldPolicy
+
+FORMAT = "awp_rl.checkpoint"
+VERSION = 1
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint that cannot be read or does not fit the given policy."""
+
+
+def atomic_torch_save(obj: Any, path: str | os.PathLike) -> Path:
+    """``torch.save`` to ``path`` through a temporary file + ``os.replace``."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            torch.save(obj, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return path
+
+
+def save_checkpoint(path: str | os.PathLike, policy: AdaWorldPolicy, extra: dict | None = None) -> Path:
+    """Save ``policy`` (config, weights, normaliser statistics) and ``extra`` (e.g. optimiser state).
+
+    >>> import tempfile, torch
+    >>> from awp_rl.modules import AdaWorldPolicy, PixelPatchTokenizer
+    >>> policy = AdaWorldPolicy.from_preset("tiny", tokenizer=PixelPatchTokenizer(8))
+    >>> path = save_checkpoint(tempfile.mkdtemp() + "/awp.pt", policy, extra={"step": 3})
+    >>> loaded, payload = load_checkpoint(path)
+    >>> payload["extra"]["step"], type(loaded).__name__
+    (3, 'AdaWorldPolicy')
+    """
+    payload = {"format": FORMAT, "version": VERSION, "config": _plain(policy.config()),
+               "state_dict": policy.state_dict(), "extra": extra or {}}
+    return atomic_torch_save(payload, path)
+
+
+def _plain(obj: Any) -> Any:
+    """Tuples -> lists etc., so configs compare equal before and after a round trip."""
+    return json.loads(json.dumps(obj))
+
+
+def _diff(a: Any, b: Any, prefix: str = "") -> list[str]:
+    if isinstance(a, dict) and isinstance(b, dict):
+        out = []
+        for k in sorted(set(a) | set(b)):
+            out += _diff(a.get(k, "<missing>"), b.get(k, "<missing>"), f"{prefix}{k}.")
+        return out
+    return [] if a == b else [f"{prefix[:-1]}: checkpoint {a!r}, policy {b!r}"]
+
+
+def read_checkpoint(path: str | os.PathLike, map_location="cpu") -> dict[str, Any]:
+    """Read and validate a checkpoint file; raises :class:`CheckpointError` with the reason."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"checkpoint {str(path)!r} does not exist")
+    try:
+        payload = torch.load(path, map_location=map_location, weights_only=True)
+    except Exception as err:  # truncated, corrupt, or not a torch file
+        raise CheckpointError(f"checkpoint {str(path)!r} is unreadable (corrupt or not an awp_rl checkpoint): {err}") from err
+    if not isinstance(payload, dict) or payload.get("format") != FORMAT:
+        raise CheckpointError(f"{str(path)!r} is not an awp_rl checkpoint (expected format {FORMAT!r})")
+    if payload.get("version") != VERSION:
+        raise CheckpointError(f"checkpoint {str(path)!r} has version {payload.get('version')!r}; this awp_rl reads {VERSION}")
+    return payload
+
+
+def load_checkpoint(path: str | os.PathLike, policy: AdaWorldPolicy | None = None, *, map_location="cpu",
+                    strict: bool = True) -> tuple[AdaWorldPolicy, dict[str, Any]]:
+    """Load a checkpoint; rebuild the policy from its config, or load into ``policy``.
+
+    Loading into a policy of another configuration (e.g. another preset) is refused with the
+    list of differing fields.
+
+    Returns:
+        ``(policy, payload)``; ``payload["extra"]`` holds what was saved beside the model.
+    """
+    payload = read_checkpoint(path, map_location)
+    config = payload["config"]
+    if policy is None:
+        policy = AdaWorldPolicy.from_config(config)
+    else:
+        diffs = _diff(config, _plain(policy.config()))
+        if diffs:
+            raise CheckpointError(f"checkpoint {str(path)!r} was saved from a different policy configuration:\n  "
+                                  + "\n  ".join(diffs[:20]))
+    try:
+        policy.load_state_dict(payload["state_dict"], strict=strict)
+    except RuntimeError as err:
+        raise CheckpointError(f"checkpoint {str(path)!r} does not fit the policy: {err}") from err
+    return policy, payload

@@ -1,0 +1,200 @@
+"""AWPLoss: one flow-matching loss over both modes (paper eq. 1-3).
+
+Per sample, mode I ("act") with probability ``p_action``, else mode II ("imagine"). The flow time t
+is sampled per sample (logit-normal by default), targets are noised ``x_t = (1-t) x0 + t eps`` and
+the model's velocity is regressed onto ``v = eps - x0`` on *target* tokens only:
+
+    loss_action      = (n_I / B)  * w_a  * MSE over the action chunk (padded steps excluded)
+    loss_world_model = (n_II / B) * w_wm * MSE over the future latents
+    loss_force       = (n_II / B) * w_f  * MSE over the future force
+
+so that their sum is, in expectation, ``p_a L1 + (1 - p_a) L2``. Noise is sampled explicitly here
+(TorchRL's loss metaclass runs forward in deterministic exploration mode).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, fields, replace
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tensordict.utils import NestedKey
+from torchrl.objectives.common import LossModule
+
+from awp_rl.modules.policy import AdaWorldPolicy, AWPKeys, Prepared
+from awp_rl.modules.sampler import Flow, expand_mask
+
+TIME_SAMPLERS = ("logit_normal", "uniform")
+
+
+def _subset(p: Prepared, idx: torch.Tensor) -> Prepared:
+    out = Prepared(batch=int(idx.numel()))
+    for f in fields(Prepared):
+        value = getattr(p, f.name)
+        if isinstance(value, torch.Tensor):
+            setattr(out, f.name, value[idx])
+    return out
+
+
+class AWPLoss(LossModule):
+    """Joint flow-matching loss of :class:`~awp_rl.modules.AdaWorldPolicy`.
+
+    Args:
+        policy: the composite policy.
+
+    Keyword Args:
+        p_action: probability of mode I per sample (1.0 = action expert only, the paper's
+            "w/o world-model supervision"; 0.0 = mode II only, the AdaOL loss).
+        time_sampling: ``"logit_normal"`` (t = sigmoid(N(mean, std))) or ``"uniform"``.
+        logit_mean, logit_std: parameters of the logit-normal.
+        action_weight, world_model_weight, force_weight: loss weights.
+        generator: optional RNG for modes, times and noise (reproducible losses).
+
+    Example:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from awp_rl.modules import AdaWorldPolicy, PixelPatchTokenizer
+        >>> policy = AdaWorldPolicy.from_preset("tiny", tokenizer=PixelPatchTokenizer(8))
+        >>> loss_fn = AWPLoss(policy, p_action=0.5)
+        >>> td = TensorDict({"pixels": torch.randint(0, 255, (4, 2, 3, 32, 32), dtype=torch.uint8),
+        ...                  ("next", "pixels"): torch.randint(0, 255, (4, 2, 3, 32, 32), dtype=torch.uint8),
+        ...                  "state": torch.randn(4, 2, 2), "action": torch.randn(4, 8, 2)}, batch_size=[4])
+        >>> losses = loss_fn(td)
+        >>> sorted(k for k in losses.keys() if k.startswith("loss_"))
+        ['loss_action', 'loss_force', 'loss_world_model']
+        >>> sum(losses[k] for k in ("loss_action", "loss_world_model", "loss_force")).backward()
+    """
+
+    @dataclass
+    class _AcceptedKeys:
+        """Configurable tensordict keys (defaults follow :class:`~awp_rl.modules.AWPKeys`).
+
+        Attributes:
+            views: camera keys (history frames; future frames under ``("next", view)``).
+            state: robot state key.
+            force: force-torque key (future force under ``("next", force)``).
+            action: the demonstrated action chunk.
+            text: text embedding key.
+            action_is_pad: bool mask of padded action steps.
+        """
+
+        views: tuple = ("pixels",)
+        state: NestedKey = "state"
+        force: NestedKey = "force"
+        action: NestedKey = "action"
+        text: NestedKey = "text_embedding"
+        action_is_pad: NestedKey = "action_is_pad"
+
+    default_keys = _AcceptedKeys
+
+    def __init__(self, policy: AdaWorldPolicy, *, p_action: float = 0.5, time_sampling: str = "logit_normal",
+                 logit_mean: float = 0.0, logit_std: float = 1.0, action_weight: float = 1.0,
+                 world_model_weight: float = 1.0, force_weight: float = 1.0,
+                 generator: torch.Generator | None = None) -> None:
+        if not isinstance(policy, AdaWorldPolicy):
+            raise TypeError(f"AWPLoss: expected an AdaWorldPolicy, got {type(policy).__name__}")
+        if not 0.0 <= p_action <= 1.0:
+            raise ValueError(f"AWPLoss: p_action must be in [0, 1], got {p_action}")
+        if time_sampling not in TIME_SAMPLERS:
+            raise ValueError(f"AWPLoss: time_sampling must be one of {TIME_SAMPLERS}, got {time_sampling!r}")
+        if p_action > 0 and not policy.has("action"):
+            raise ValueError("AWPLoss: p_action > 0 needs an action expert in the policy")
+        if p_action < 1 and not (policy.has("world_model") or policy.has("force")):
+            raise ValueError("AWPLoss: p_action < 1 needs a world model or a force predictor in the policy")
+        self._in_keys = None
+        self._out_keys = None
+        super().__init__()
+        self.policy = policy
+        self.p_action = p_action
+        self.time_sampling = time_sampling
+        self.logit_mean = logit_mean
+        self.logit_std = logit_std
+        self.weights = {"action": action_weight, "world_model": world_model_weight, "force": force_weight}
+        self.generator = generator
+        pk = policy.keys
+        self.set_keys(views=pk.views, state=pk.state, force=pk.force, action=pk.action, text=pk.text,
+                      action_is_pad=pk.action_is_pad)
+
+    def _forward_value_estimator_keys(self, **kwargs) -> None:
+        pass
+
+    @property
+    def in_keys(self):
+        k = self.tensor_keys
+        keys = list(k.views) + [("next", v) for v in k.views] + [k.action]
+        if self.policy._uses_state():
+            keys.append(k.state)
+        if self.policy.has("force"):
+            keys += [k.force, ("next", k.force)]
+        return keys
+
+    @in_keys.setter
+    def in_keys(self, value):
+        self._in_keys = value
+
+    @property
+    def out_keys(self):
+        return ["loss_action", "loss_world_model", "loss_force"]
+
+    @out_keys.setter
+    def out_keys(self, value):
+        self._out_keys = value
+
+    def _policy_keys(self) -> AWPKeys:
+        k = self.tensor_keys
+        return replace(self.policy.keys, views=tuple(k.views), state=k.state, force=k.force, action=k.action,
+                       text=k.text, action_is_pad=k.action_is_pad)
+
+    def sample_time(self, n: int, device) -> torch.Tensor:
+        if self.time_sampling == "uniform":
+            return torch.rand(n, generator=self.generator).to(device)
+        z = torch.randn(n, generator=self.generator) * self.logit_std + self.logit_mean
+        return torch.sigmoid(z).to(device)
+
+    def _flow_loss(self, p: Prepared, mode: str, weights: dict[str, torch.Tensor | None]) -> dict[str, torch.Tensor]:
+        """Noise the targets of ``mode``'s flow at random t, predict, masked MSE per stream."""
+        flow = self.policy.flow(p, mode)
+        t = self.sample_time(p.batch, p.latents.device if p.latents is not None else next(iter(flow.values()))[0].device)
+        noisy: Flow = {}
+        targets = {}
+        for name, (x0, mask) in flow.items():
+            eps = torch.randn(x0.shape, generator=self.generator).to(x0)
+            tb = t.view(-1, *([1] * (x0.dim() - 1)))
+            known = expand_mask(mask, x0)
+            noisy[name] = (torch.where(known, x0, (1 - tb) * x0 + tb * eps), mask)
+            targets[name] = eps - x0
+        v = self.policy.velocity(noisy, t, p.state, p.text)
+        out = {}
+        for name, w in weights.items():
+            if name not in flow:
+                continue
+            x0, mask = flow[name]
+            sel = ~mask.bool()  # target tokens
+            if w is not None:
+                sel = sel & w
+            sel = expand_mask(sel, x0).expand_as(x0)
+            err = (v[name].float() - targets[name].float()).pow(2)
+            out[name] = err[sel].mean() if sel.any() else err.sum() * 0.0
+        return out
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDict:
+        policy = self.policy
+        p = policy.prepare(tensordict, future=self.p_action < 1, action=policy.has("action"), keys=self._policy_keys())
+        b = p.batch
+        device = p.action.device if p.action is not None else (p.latents.device if p.latents is not None else p.force.device)
+        mode_act = (torch.rand(b, generator=self.generator) < self.p_action).to(device)
+        zero = torch.zeros((), device=device)
+        losses = {"action": zero, "world_model": zero, "force": zero}
+        n_act = int(mode_act.sum())
+        if n_act > 0:
+            sub = _subset(p, mode_act.nonzero().squeeze(1))
+            out = self._flow_loss(sub, "act", {"action": ~sub.action_is_pad})
+            losses["action"] = out["action"] * (n_act / b)
+        if n_act < b:
+            sub = _subset(p, (~mode_act).nonzero().squeeze(1))
+            out = self._flow_loss(sub, "imagine", {"world_model": None, "force": None})
+            for name in ("world_model", "force"):
+                if name in out:
+                    losses[name] = out[name] * ((b - n_act) / b)
+        result = {f"loss_{n}": self.weights[n] * l for n, l in losses.items()}
+        result["fraction_act"] = torch.tensor(n_act / b, device=device)
+        return TensorDict(result, batch_size=[])

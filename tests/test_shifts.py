@@ -115,6 +115,18 @@ class TestEnvWithShifts:
         assert td["next", "pixels"].shape == (3, 2, 3, SIZE, SIZE)
         assert td["next", "pixels"].dtype == torch.uint8
 
+    def test_combined_shifts(self):
+        actions = _actions(3)
+        base = _episodes(make_pusht_env(image_size=SIZE, seed=5), actions)[0]
+        shifts = ["light", "texture", "color"]
+        check_env_specs(make_pusht_env(image_size=SIZE, seed=5, shift=shifts))
+        env = make_pusht_env(image_size=SIZE, seed=5, shift=shifts)
+        names = [type(t).__name__ for t in env.transform[:3]]
+        assert names == ["RandomColor", "BackgroundTexture", "RandomLighting"]
+        for b, s in zip(base, _episodes(env, actions)[0]):
+            assert not torch.equal(b["pixels"], s["pixels"])
+            assert torch.equal(b["state"], s["state"]) and torch.equal(b["coverage"], s["coverage"])
+
     def test_strength_zero_is_identity(self):
         actions = _actions(2)
         base = _episodes(make_pusht_env(image_size=SIZE, seed=4), actions)[0]

@@ -15,7 +15,8 @@ What this module exposes:
   seed gym-pusht with ``s``; later resets continue its generator, so a seed and a sequence of
   actions reproduce every pixel.
 - :func:`make_pusht_env` — the base env plus the transform stack (shift, frame history, step
-  counter).
+  counter); :func:`make_shift` builds one shift of :mod:`awp_rl.envs.shifts` by name.
+- :class:`LayerRenderer` — the label render behind ``pixels_layers``.
 - :func:`get_sim_state` / :func:`set_sim_state` — the 10 floats of :data:`SIM_STATE_FIELDS`
   (deepcopy of the gym env fails on a cffi callback; saving and restoring these works in µs).
 - :func:`block_coverage`, :func:`unwrap_pusht` — helpers on the underlying gym env.
@@ -59,6 +60,8 @@ __all__ = [
     "block_coverage",
     "unwrap_pusht",
     "LayerRenderer",
+    "SHIFTS",
+    "make_shift",
 ]
 
 OBS_KEYS = ("pixels", "state", "block_pose")
@@ -296,7 +299,8 @@ class PushTEnv(EnvBase):
         if self.render_layers:
             obs["pixels_layers"] = Bounded(0, 255, (4, size, size), dtype=torch.uint8, device=self.device)
         if "state" in self.obs_keys:
-            obs["state"] = Bounded(0.0, WORKSPACE, (2,), dtype=torch.float32, device=self.device)
+            # the PD-driven agent can overshoot the [0, 512] targets a little: no bounds here
+            obs["state"] = Unbounded((2,), dtype=torch.float32, device=self.device)
         if "block_pose" in self.obs_keys:
             obs["block_pose"] = Unbounded((3,), dtype=torch.float32, device=self.device)
         self.observation_spec = Composite(obs, device=self.device)
@@ -363,7 +367,9 @@ class PushTEnv(EnvBase):
         super().close(raise_if_closed=raise_if_closed)
 
 
-SHIFTS = ("texture", "light", "color")
+SHIFTS = ("color", "texture", "light")
+"""Shift names, in the order :func:`make_pusht_env` applies them: colour reads the renderer's own
+background colour, texture only swaps the background term, lighting acts on the finished frame."""
 
 
 def make_shift(name: str, strength: float = 1.0, seed: int | None = None) -> Transform:
@@ -400,7 +406,8 @@ def make_pusht_env(
             and ``state`` into ``[history, 2]`` (the first frame repeated at reset).
         obs_keys: subset of :data:`OBS_KEYS`.
         seed: seed of the first reset (``None``: unseeded).
-        shift: ``"texture"``, ``"light"``, ``"color"``, a sequence of them, or ``None``.
+        shift: ``"texture"``, ``"light"``, ``"color"``, several of them (applied in the order of
+            :data:`SHIFTS`), or ``None``.
         device: device of the env's tensors.
         max_steps: episode length before truncation.
         shift_strength: strength in [0, 1] of every shift.
@@ -415,6 +422,10 @@ def make_pusht_env(
     if int(max_steps) < 1:
         raise ValueError(f"max_steps must be >= 1, got {max_steps!r}")
     names = () if shift is None else (shift,) if isinstance(shift, str) else tuple(shift)
+    unknown = [name for name in names if name not in SHIFTS]
+    if unknown:
+        raise ValueError(f"unknown shift {unknown[0]!r}; expected one of {SHIFTS} or None")
+    names = tuple(name for name in SHIFTS if name in names)
     obs_keys = tuple(obs_keys)
     if names and "pixels" not in obs_keys:
         raise ValueError(f"shift={shift!r} needs 'pixels' in obs_keys, got {obs_keys}")
@@ -426,10 +437,12 @@ def make_pusht_env(
     if needs_layers:
         transforms.append(ExcludeTransform("pixels_layers"))
     if history > 1:
-        stacked = [k for k in obs_keys]
-        for key in stacked:
+        for key in obs_keys:
             dim = -4 if key == "pixels" else -2
-            transforms += [UnsqueezeTransform(dim, in_keys=[key]), CatFrames(N=history, dim=dim, in_keys=[key])]
+            transforms += [
+                UnsqueezeTransform(dim, in_keys=[key]),  # [3, H, W] -> [1, 3, H, W]; [2] -> [1, 2]
+                CatFrames(N=history, dim=dim, in_keys=[key]),  # -> [history, ...]
+            ]
     transforms.append(StepCounter(max_steps=max_steps))
     env = TransformedEnv(base, Compose(*transforms))
     if seed is not None:

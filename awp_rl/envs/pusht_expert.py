@@ -39,6 +39,8 @@ with warnings.catch_warnings():
     warnings.simplefilter("ignore")
     from gym_pusht.envs.pusht import PushTEnv
 
+from awp_rl.envs.pusht import SIM_STATE_FIELDS, get_sim_state, set_sim_state  # the one shared copy
+
 __all__ = [
     "DEMO_SEED_OFFSET",
     "SIM_STATE_FIELDS",
@@ -52,11 +54,6 @@ __all__ = [
 DEMO_SEED_OFFSET = 100_000
 """First seed of expert demonstrations; evaluation uses seeds ``0 .. DEMO_SEED_OFFSET - 1``."""
 
-SIM_STATE_FIELDS = (
-    "agent_x", "agent_y", "agent_vx", "agent_vy",
-    "block_x", "block_y", "block_angle", "block_vx", "block_vy", "block_angular_velocity",
-)
-"""Layout of the 10-float simulator state of :func:`get_sim_state`."""
 
 AGENT_RADIUS = 15.0
 ARENA_LOW, ARENA_HIGH = 23.0, 488.0  # agent centre stays inside the walls (5..506, radius 2)
@@ -81,60 +78,6 @@ def _unwrap(env) -> PushTEnv:
     if not hasattr(base, "block"):
         raise RuntimeError("the PushTEnv has not been reset yet: call env.reset() first")
     return base
-
-
-def get_sim_state(env) -> np.ndarray:
-    """Read the 10-float simulator state (see :data:`SIM_STATE_FIELDS`) of a PushT env.
-
-    Args:
-        env: a gym_pusht ``PushTEnv`` or a gymnasium wrapper of one, already reset.
-
-    Example:
-        >>> from gym_pusht.envs.pusht import PushTEnv
-        >>> env = PushTEnv(obs_type="state"); _ = env.reset(seed=0)
-        >>> get_sim_state(env).shape
-        (10,)
-    """
-    base = _unwrap(env)
-    agent, block = base.agent, base.block
-    return np.array(
-        [*agent.position, *agent.velocity, *block.position, block.angle, *block.velocity,
-         block.angular_velocity],
-        dtype=np.float64,
-    )
-
-
-def set_sim_state(env, state) -> None:
-    """Overwrite the pymunk bodies of a PushT env with a state from :func:`get_sim_state`.
-
-    The block angle is set before its position: pymunk rotates a body about its centre of
-    gravity, which is not the body origin for the T, so the other order would move the block.
-
-    Args:
-        env: a gym_pusht ``PushTEnv`` or a wrapper of one, already reset.
-        state: 10 floats laid out as :data:`SIM_STATE_FIELDS`.
-
-    Example:
-        >>> from gym_pusht.envs.pusht import PushTEnv
-        >>> a, b = PushTEnv(obs_type="state"), PushTEnv(obs_type="state")
-        >>> _ = a.reset(seed=1); _ = b.reset(seed=2)
-        >>> set_sim_state(b, get_sim_state(a))
-        >>> bool((get_sim_state(b) == get_sim_state(a)).all())
-        True
-    """
-    state = np.asarray(state, dtype=np.float64)
-    if state.shape != (10,) or not np.isfinite(state).all():
-        raise ValueError(f"expected 10 finite floats laid out as {SIM_STATE_FIELDS}, got {state!r}")
-    base = _unwrap(env)
-    agent, block = base.agent, base.block
-    agent.position = (state[0], state[1])
-    agent.velocity = (state[2], state[3])
-    block.angle = state[6]
-    block.position = (state[4], state[5])
-    block.velocity = (state[7], state[8])
-    block.angular_velocity = state[9]
-    base.space.reindex_shapes_for_body(agent)
-    base.space.reindex_shapes_for_body(block)
 
 
 # ----------------------------------------------------------------------------- geometry

@@ -16,6 +16,8 @@ _EXTRA_OF = {
     "transformers": "cosmos",
     "safetensors": "cosmos",
     "matplotlib": "plots",
+    "PIL": "data",
+    "av": "video",
     "peft": "core (reinstall awp_rl)",
 }
 

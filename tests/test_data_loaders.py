@@ -194,7 +194,7 @@ def test_lerobot_key_map(tmp_path):
 def test_lerobot_video_needs_av(tmp_path):
     root = _write_lerobot(tmp_path / "ds", "v2.1", video=True)
     if importlib.util.find_spec("av") is None:
-        with pytest.raises(ImportError, match="pip install av"):
+        with pytest.raises(ImportError, match=r"awp_rl\[video\]"):
             load_lerobot(root, progress=False)
     else:  # with PyAV but without the mp4 files, the missing file is named
         with pytest.raises(FileNotFoundError, match="episode_000000.mp4"):

@@ -8,7 +8,7 @@
   ``meta/episodes.jsonl``, ``data/chunk-XXX/episode_XXXXXX.parquet``) and v3.0
   (``meta/episodes/chunk-XXX/file-XXX.parquet``, ``data/chunk-XXX/file-XXX.parquet``).
   Image features stored in the parquet files (PNG/JPEG bytes) are decoded with Pillow; video
-  features need PyAV (``pip install av``).
+  features need PyAV (``pip install 'awp_rl[video]'``).
 
 Both produce the keys of ``docs/data_contract.md``: ``pixels`` uint8 ``[3, H, W]``, ``state``,
 ``action``, ``episode``, plus ``("next", key)`` observations (the next step of the same episode;
@@ -254,10 +254,7 @@ def _column_tensor(column, feature: dict | None) -> torch.Tensor:
 
 
 def _decode_images(column, name: str) -> torch.Tensor:
-    try:
-        from PIL import Image
-    except ImportError as err:
-        raise ImportError(f"decoding the LeRobot image feature '{name}' needs Pillow: pip install pillow") from err
+    Image = require("PIL.Image", f"decoding the LeRobot image feature '{name}'")
     frames = []
     for item in column.to_pylist():
         raw = item.get("bytes") if isinstance(item, dict) else item
@@ -269,13 +266,7 @@ def _decode_images(column, name: str) -> torch.Tensor:
 
 
 def _decode_videos(root: Path, info: dict, version: str, key: str, table, episodes: dict[int, dict]) -> torch.Tensor:
-    try:
-        import av
-    except ImportError as err:
-        raise ImportError(
-            f"the LeRobot feature '{key}' is stored as video; decoding it needs PyAV: pip install av "
-            "(or convert the dataset to image features)"
-        ) from err
+    av = require("av", f"decoding the LeRobot video feature '{key}' (or convert the dataset to image features)")
     template = info.get("video_path")
     if template is None:
         raise KeyError(f"{root}: meta/info.json has no 'video_path' for the video feature '{key}'")

@@ -48,32 +48,78 @@ def attention_mask(streams: Sequence[StreamTokens], fusion: str, known_only: boo
     return allowed
 
 
+def owner_mask(q_owner: torch.Tensor, k_owner: torch.Tensor, fusion: str) -> torch.Tensor | None:
+    """Attention mask ``[1, 1, Nq, Nk]`` from the stream index of each query and key token (0 = primary)."""
+    if fusion != "cross_attention":
+        return None
+    same = q_owner[:, None] == k_owner[None, :]
+    to_primary = (q_owner[:, None] != 0) & (k_owner[None, :] == 0)
+    return (same | to_primary)[None, None]
+
+
+def group_index(st: StreamTokens, known: bool) -> torch.Tensor:
+    """Indices of the known (or target) token groups; the layout must be the same for the whole batch."""
+    b, n_tok = st.known.shape
+    g = st.emb.shape[1]
+    flags = st.known.view(b, g, n_tok // g)[0, :, 0]
+    return (flags if known else ~flags).nonzero().squeeze(1)
+
+
+def select_groups(st: StreamTokens, idx: torch.Tensor) -> StreamTokens:
+    """The sub-sequence of ``st`` made of the token groups ``idx`` (tokens, conditioning, RoPE, mask)."""
+    b, n_tok, d = st.tokens.shape
+    g = st.emb.shape[1]
+    n = n_tok // g
+    tokens = st.tokens.view(b, g, n, d)[:, idx].reshape(b, -1, d)  # [B, G, n, D] -> [B, G', n, D] -> [B, N', D]
+    rope = None
+    if st.rope is not None:
+        rope = tuple(r.view(g, n, -1)[idx].reshape(idx.numel() * n, -1) for r in st.rope)
+    lora = st.adaln_lora[:, idx] if st.adaln_lora is not None else None
+    known = st.known.view(b, g, n)[:, idx].reshape(b, -1)
+    return StreamTokens(tokens, st.emb[:, idx], lora, rope, known, st.context, st.layout)
+
+
+def scatter_groups(full: torch.Tensor, idx: torch.Tensor, part: torch.Tensor, st: StreamTokens) -> torch.Tensor:
+    """Put the tokens of groups ``idx`` (``part`` [B, N', D]) back into ``full`` [B, N, D]."""
+    b, n_tok, d = full.shape
+    g = st.emb.shape[1]
+    out = full.view(b, g, n_tok // g, d).clone()
+    out[:, idx] = part.view(b, idx.numel(), n_tok // g, d)
+    return out.view(b, n_tok, d)
+
+
 def run_blocks(block_lists: Sequence[nn.ModuleList], streams: Sequence[StreamTokens],
-               mask: torch.Tensor | None = None) -> list[torch.Tensor]:
+               mask: torch.Tensor | None = None, *, past_kv: list | None = None, return_kv: bool = False):
     """Run the streams' blocks layer by layer with one joint attention per layer.
 
     Args:
         block_lists: the blocks each stream uses (all of the same depth).
         streams: the embedded tokens of each stream.
-        mask: optional boolean attention mask over the concatenated tokens.
+        mask: optional boolean attention mask over the concatenated tokens (keys: past first).
+        past_kv: per layer ``(k, v)`` of tokens computed earlier (e.g. cached known tokens) that
+            the queries also attend to.
+        return_kv: also return this call's per-layer ``(k, v)``.
 
     Returns:
-        the output tokens of each stream.
+        the output tokens of each stream (and the per-layer keys/values if ``return_kv``).
     """
     depth = len(block_lists[0])
     if any(len(b) != depth for b in block_lists):
         raise ValueError(f"joined streams must have equal depth, got {[len(b) for b in block_lists]}")
     xs = [s.tokens for s in streams]
     sizes = [x.shape[1] for x in xs]
+    kv = []
     for layer in range(depth):
         parts = [blocks[layer].attention_inputs(x, s.emb, s.adaln_lora, s.rope)
                  for blocks, x, s in zip(block_lists, xs, streams)]
-        if len(parts) == 1:
-            q, k, v, _ = parts[0]
-        else:
-            q, k, v = (torch.cat([p[i] for p in parts], dim=2) for i in range(3))  # [B, H, sum N, hd]
+        q, k, v = (torch.cat([p[i] for p in parts], dim=2) for i in range(3))  # [B, H, sum N, hd]
+        if return_kv:
+            kv.append((k, v))
+        if past_kv is not None:
+            k = torch.cat([past_kv[layer][0], k], dim=2)
+            v = torch.cat([past_kv[layer][1], v], dim=2)
         o = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
         outs = o.split(sizes, dim=2)
         xs = [blocks[layer].attention_output(x, o_i, p[3], s.emb, s.adaln_lora, s.context)
               for blocks, x, o_i, p, s in zip(block_lists, xs, outs, parts, streams)]
-    return xs
+    return (xs, kv) if return_kv else xs

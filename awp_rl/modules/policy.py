@@ -27,7 +27,8 @@ from torch import nn
 from awp_rl.modules.action_expert import ActionExpert
 from awp_rl.modules.config import Horizons, StreamConfig
 from awp_rl.modules.force_predictor import ForcePredictor
-from awp_rl.modules.fusion import FUSIONS, attention_mask, run_blocks
+from awp_rl.modules.fusion import (FUSIONS, attention_mask, group_index, owner_mask, run_blocks, scatter_groups,
+                                   select_groups)
 from awp_rl.modules.sampler import Flow, euler_sample
 from awp_rl.modules.stream import StreamModule, StreamTokens
 from awp_rl.modules.tokenizers import Tokenizer
@@ -388,42 +389,85 @@ class AdaWorldPolicy(TensorDictModuleBase):
         return f if t_tok == 1 else 1 + (f - 1) // t_tok
 
     # -- the joint network ---------------------------------------------------------------------
+    def _group_time(self, mask: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+        """Per-group flow time: ``t_known`` on known groups, the sample's ``t`` [B] on targets."""
+        return torch.where(mask.bool(), torch.full_like(mask, self.t_known, dtype=torch.float32),
+                           t.float().view(-1, *([1] * (mask.dim() - 1))).expand(mask.shape))
+
+    def _tokens(self, flow: Flow, t: torch.Tensor, state, text):
+        """Embed every stream of ``flow``: (names, tokens for the blocks, each stream's own tokens, block lists).
+
+        Under ``concat`` the non-primary streams are projected to the primary width and conditioned
+        by the primary stream's embedders, since they run through its blocks."""
+        names = [n for n in STREAMS if n in flow]
+        own = {n: self.net(n).embed(flow[n][0], flow[n][1], self._group_time(flow[n][1], t), state, text) for n in names}
+        if self.fusion != "concat":
+            return names, [own[n] for n in names], own, [self.net(n).blocks for n in names]
+        primary = self.net(self.primary)
+        shared = []
+        for n in names:
+            st = own[n]
+            if n != self.primary:
+                emb, lora = primary.conditioning(self._group_time(flow[n][1], t), state, primary._text(text)[1])
+                st = StreamTokens(self.concat_in[n](st.tokens), emb, lora, st.rope, st.known, None, st.layout)
+            shared.append(st)
+        return names, shared, own, [primary.blocks] * len(names)
+
+    def _heads(self, names, outs, own) -> dict[str, torch.Tensor]:
+        if self.fusion == "concat":
+            outs = [o if n == self.primary else self.concat_out[n](o) for n, o in zip(names, outs)]
+        return {n: self.net(n).head(o, own[n]) for n, o in zip(names, outs)}
+
     def velocity(self, flow: Flow, t: torch.Tensor, state: torch.Tensor | None = None,
                  text: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
         """Predicted velocity of every stream in ``flow`` at flow time ``t`` [B] (targets) / ``t_known`` (known)."""
-        names = [n for n in STREAMS if n in flow]
-        sts: dict[str, StreamTokens] = {}
-        for n in names:
-            x, mask = flow[n]
-            tg = torch.where(mask.bool(), torch.full_like(mask, self.t_known, dtype=torch.float32),
-                             t.float().view(-1, *([1] * (mask.dim() - 1))).expand(mask.shape))
-            sts[n] = self.net(n).embed(x, mask, tg, state, text)
-        if self.fusion == "concat":
-            primary = self.net(self.primary)
-            shared = []
-            for n in names:
-                st = sts[n]
-                if n == self.primary:
-                    shared.append(st)
-                    continue
-                x, mask = flow[n]
-                tg = torch.where(mask.bool(), torch.full_like(mask, self.t_known, dtype=torch.float32),
-                                 t.float().view(-1, 1).expand(mask.shape))
-                emb, lora = primary.conditioning(tg, state, primary._text(text)[1])
-                shared.append(StreamTokens(self.concat_in[n](st.tokens), emb, lora, st.rope, st.known, None, st.layout))
-            block_lists = [primary.blocks] * len(names)
-            outs = run_blocks(block_lists, shared, attention_mask(shared, "mmsa", self.known_attends_known))
-            outs = [o if n == self.primary else self.concat_out[n](o) for n, o in zip(names, outs)]
-        else:
-            stl = [sts[n] for n in names]
-            outs = run_blocks([self.net(n).blocks for n in names], stl,
-                              attention_mask(stl, self.fusion, self.known_attends_known))
-        return {n: self.net(n).head(o, sts[n]) for n, o in zip(names, outs)}
+        names, sts, own, block_lists = self._tokens(flow, t, state, text)
+        fusion = "mmsa" if self.fusion == "concat" else self.fusion
+        outs = run_blocks(block_lists, sts, attention_mask(sts, fusion, self.known_attends_known))
+        return self._heads(names, outs, own)
 
     def sample(self, flow: Flow, state=None, text=None, num_steps: int | None = None,
                generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
-        """Euler-sample all targets of ``flow`` (known entries returned unchanged)."""
-        return euler_sample(lambda f, t: self.velocity(f, t, state, text), flow, num_steps or self.num_steps, generator)
+        """Euler-sample all targets of ``flow`` (known entries returned unchanged).
+
+        With ``known_attends_known`` the known tokens' keys/values are computed once and reused by
+        every Euler step (they depend neither on the targets nor on t); the result equals the
+        uncached masked model."""
+        steps = num_steps or self.num_steps
+        if self.known_attends_known and _uniform_masks(flow):
+            return euler_sample(self._cached_velocity(flow, state, text), flow, steps, generator)
+        return euler_sample(lambda f, t: self.velocity(f, t, state, text), flow, steps, generator)
+
+    def _cached_velocity(self, flow: Flow, state, text):
+        """A velocity function that runs only the target tokens through the blocks, attending to
+        the known tokens' cached keys/values (computed here, once)."""
+        b = next(iter(flow.values()))[0].shape[0]
+        names, sts, own, block_lists = self._tokens(flow, torch.zeros(b, device=self._device()), state, text)
+        known_idx = [group_index(st, known=True) for st in sts]
+        target_idx = [group_index(st, known=False) for st in sts]
+        fusion = "mmsa" if self.fusion == "concat" else self.fusion
+        with_known = [i for i, idx in enumerate(known_idx) if idx.numel() > 0]
+        active = [i for i, idx in enumerate(target_idx) if idx.numel() > 0]
+        if not with_known or not active:  # nothing to cache (or nothing to generate)
+            return lambda f, t: self.velocity(f, t, state, text)
+        known_sts = [select_groups(sts[i], known_idx[i]) for i in with_known]
+        # stream index of every token (0 = primary) for the cross-attention rule
+        k_own = torch.cat([torch.full((st.tokens.shape[1],), i) for i, st in zip(with_known, known_sts)])
+        cache = run_blocks([block_lists[i] for i in with_known], known_sts, owner_mask(k_own, k_own, fusion),
+                           return_kv=True)[1]
+
+        def velocity(f: Flow, t: torch.Tensor) -> dict[str, torch.Tensor]:
+            names_t, sts_t, own_t, _ = self._tokens(f, t, state, text)
+            tgt = [select_groups(sts_t[i], target_idx[i]) for i in active]
+            q_own = torch.cat([torch.full((s.tokens.shape[1],), i) for i, s in zip(active, tgt)])
+            mask = owner_mask(q_own, torch.cat([k_own, q_own]), fusion)
+            outs_t = run_blocks([block_lists[i] for i in active], tgt, mask, past_kv=cache)
+            outs = [torch.zeros_like(s.tokens) for s in sts_t]  # known groups: velocity unused
+            for i, o in zip(active, outs_t):
+                outs[i] = scatter_groups(outs[i], target_idx[i], o, sts_t[i])
+            return self._heads(names_t, outs, own_t)
+
+        return velocity
 
     # -- entry points --------------------------------------------------------------------------
     def _batched(self, td: TensorDictBase) -> tuple[TensorDictBase, bool]:
@@ -475,6 +519,11 @@ class AdaWorldPolicy(TensorDictModuleBase):
         if self.tokenizer is not None:
             counts["tokenizer"] = sum(p.numel() for p in self.tokenizer.parameters())
         return counts
+
+
+def _uniform_masks(flow: Flow) -> bool:
+    """Caching needs one token layout for the whole batch (true for sampling, not for training)."""
+    return all(bool((m == m[:1]).all()) for _, m in flow.values())
 
 
 class _nullcontext:

@@ -1,0 +1,62 @@
+"""Known-token caching: the cached sampler equals the uncached masked model, in every fusion and mode."""
+import pytest
+import torch
+from tensordict import TensorDict
+
+from awp_rl.modules import AdaWorldPolicy, PixelPatchTokenizer
+from awp_rl.modules.sampler import euler_sample
+
+
+def _make_policy(fusion: str, known_attends_known: bool = True) -> AdaWorldPolicy:
+    torch.manual_seed(0)
+    policy = AdaWorldPolicy.from_preset("tiny", tokenizer=PixelPatchTokenizer(8), with_force=True, fusion=fusion,
+                                        known_attends_known=known_attends_known)
+    g = torch.Generator().manual_seed(1)
+    with torch.no_grad():  # non-zero weights everywhere (adaLN-Zero would hide information flow)
+        for p in policy.parameters():
+            p.copy_(torch.randn(p.shape, generator=g) * 0.1)
+    return policy
+
+
+def _make_td(batch: int = 3) -> TensorDict:
+    g = torch.Generator().manual_seed(2)
+    return TensorDict({
+        "pixels": torch.randint(0, 255, (batch, 2, 3, 32, 32), dtype=torch.uint8, generator=g),
+        "state": torch.randn(batch, 2, 2, generator=g),
+        "force": torch.randn(batch, 2, 6, generator=g),
+        "action": torch.randn(batch, 8, 2, generator=g),
+    }, batch_size=[batch])
+
+
+class TestKnownTokenCache:
+    @pytest.mark.parametrize("fusion", ["mmsa", "cross_attention", "concat"])
+    @pytest.mark.parametrize("mode", ["act", "imagine"])
+    def test_cached_equals_uncached(self, fusion, mode):
+        policy = _make_policy(fusion)
+        p = policy.prepare(_make_td(), action=True)
+        flow = policy.flow(p, mode)
+        cached = policy.sample(flow, p.state, None, 4, torch.Generator().manual_seed(0))
+        uncached = euler_sample(lambda f, t: policy.velocity(f, t, p.state, None), flow, 4,
+                                torch.Generator().manual_seed(0))
+        for name in cached:
+            torch.testing.assert_close(cached[name], uncached[name], atol=1e-5, rtol=1e-5)
+
+    def test_mask_changes_the_model(self):
+        """The block mask is real: without it the known tokens see the targets and outputs differ."""
+        masked, full = _make_policy("mmsa", True), _make_policy("mmsa", False)
+        td = _make_td()
+        a = masked.act(td.clone(), generator=torch.Generator().manual_seed(0))["action"]
+        b = full.act(td.clone(), generator=torch.Generator().manual_seed(0))["action"]
+        assert (a - b).abs().max() > 1e-3
+
+    def test_known_tokens_ignore_targets(self):
+        """With the mask, the known tokens' velocity does not depend on the noisy targets."""
+        policy = _make_policy("mmsa")
+        p = policy.prepare(_make_td(), action=True)
+        flow = policy.flow(p, "act")
+        t = torch.full((3,), 0.7)
+        v1 = policy.velocity(flow, t, p.state)
+        x, m = flow["action"]
+        v2 = policy.velocity({**flow, "action": (x + 5.0, m)}, t, p.state)
+        torch.testing.assert_close(v1["world_model"], v2["world_model"])
+        assert (v1["action"] - v2["action"]).abs().max() > 1e-4

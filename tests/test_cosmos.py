@@ -1,18 +1,19 @@
 """Cosmos-Predict2 compatibility: key maps, checkpoint loading, the Wan2.1 VAE tokenizer, and
-WorldModelNet against diffusers' CosmosTransformer3DModel at tiny random-init configs."""
+WorldModelNet against diffusers' CosmosTransformer3DModel at tiny random-init configs.
+
+The checks against diffusers are skipped (with the reason) without the 'cosmos' extra; the key
+maps, the 2B preset's counts and the missing-extra errors are checked either way."""
 from __future__ import annotations
 
+import sys
 from types import SimpleNamespace
 
 import pytest
 import torch
 import torch.nn.functional as F
 
-diffusers = pytest.importorskip("diffusers", reason="Cosmos checks need the 'cosmos' extra (diffusers)")
-safetensors_torch = pytest.importorskip("safetensors.torch", reason="Cosmos checks need safetensors")
-
-from awp_rl.modules import cosmos  # noqa: E402
-from awp_rl.modules.cosmos import (  # noqa: E402
+from awp_rl.modules import cosmos
+from awp_rl.modules.cosmos import (
     cosmos_2b_config,
     cosmos_lora_targets,
     diffusers_config,
@@ -22,7 +23,14 @@ from awp_rl.modules.cosmos import (  # noqa: E402
     ours_to_diffusers,
     ours_to_nvidia,
 )
-from awp_rl.modules.wan_vae import WAN21_LATENT_MEAN, WAN21_LATENT_STD, WanVAETokenizer  # noqa: E402
+from awp_rl.modules.wan_vae import WAN21_LATENT_MEAN, WAN21_LATENT_STD, WanVAETokenizer
+
+try:
+    import diffusers
+    import safetensors.torch as safetensors_torch
+except ImportError:  # the 'cosmos' extra is not installed
+    diffusers = safetensors_torch = None
+needs_cosmos = pytest.mark.skipif(diffusers is None, reason="needs the 'cosmos' extra (diffusers, safetensors)")
 
 TINY_VAE = {"base_dim": 16, "num_res_blocks": 1}
 
@@ -44,6 +52,18 @@ def _make_diffusers(seed: int = 0, **overrides):
             m.norm_q.eps = 1e-6
             m.norm_k.eps = 1e-6
     return model
+
+
+def _stream_config(c, **extra):
+    """Our StreamConfig of a diffusers CosmosTransformer3DModel config (``extra``: AWP-only fields)."""
+    from awp_rl.modules.config import StreamConfig
+
+    return StreamConfig(dim=c.num_attention_heads * c.attention_head_dim, depth=c.num_layers,
+                        num_heads=c.num_attention_heads, head_dim=c.attention_head_dim, mlp_ratio=c.mlp_ratio,
+                        adaln_lora_dim=c.adaln_lora_dim, in_channels=c.in_channels - 1, out_channels=c.out_channels,
+                        patch_size=tuple(c.patch_size), rope_scale=tuple(c.rope_scale),
+                        max_size=tuple(m // p for m, p in zip(c.max_size, c.patch_size)), text_dim=c.text_embed_dim,
+                        concat_padding_mask=True, qk_norm_eps=1e-6, **extra)
 
 
 def _random_cosmos_state(depth: int = 2, dim: int = 8, seed: int = 0) -> dict[str, torch.Tensor]:
@@ -86,6 +106,7 @@ class TestKeyMaps:
         assert all(back[k] is ours[k] for k in ours)  # renamed only, never copied or reshaped
         assert ours_to_nvidia(back) == nvidia
 
+    @needs_cosmos
     def test_covers_every_diffusers_parameter(self):
         model = _make_diffusers(num_layers=2)
         dif_names = set(model.state_dict())
@@ -112,8 +133,31 @@ class TestKeyMaps:
         names = cosmos_lora_targets(4)
         assert len(names) == 4 * 2 * 4
         assert names[0] == "blocks.0.self_attn.q_proj" and names[-1] == "blocks.3.cross_attn.output_proj"
-        with_mlp = cosmos_lora_targets(2, mlp=True, prefix="world_model.")
+        with_mlp = cosmos_lora_targets(2, include_mlp=True, prefix="world_model.")
         assert "world_model.blocks.1.mlp.layer2" in with_mlp and len(with_mlp) == 2 * 10
+        assert cosmos_lora_targets(3, include_cross_attn=False) == [
+            f"blocks.{i}.self_attn.{p}" for i in range(3) for p in ("q_proj", "k_proj", "v_proj", "output_proj")]
+        with pytest.raises(ValueError, match="num_layers must be an int >= 0, got -1"):
+            cosmos_lora_targets(-1)
+
+    @pytest.mark.parametrize("include_cross_attn, include_mlp", [(True, False), (False, False), (True, True)])
+    def test_lora_targets_are_exactly_the_attention_linears_of_the_first_blocks(self, include_cross_attn,
+                                                                                 include_mlp):
+        """Checked against the modules of a Cosmos-configured WorldModelNet (tiny), not against the name list."""
+        from awp_rl.modules.config import StreamConfig
+        from awp_rl.modules.world_model import WorldModelNet
+
+        net = WorldModelNet(StreamConfig(dim=48, depth=3, num_heads=2, head_dim=24, adaln_lora_dim=8,
+                                         in_channels=16, text_dim=32, state_dim=2, text_pool_dim=32))
+        k = 2
+        wanted = {"self_attn"} | ({"cross_attn"} if include_cross_attn else set()) | ({"mlp"} if include_mlp else set())
+        expected = [name for name, m in net.named_modules() if isinstance(m, torch.nn.Linear)
+                    and name.startswith("blocks.") and int(name.split(".")[1]) < k and name.split(".")[2] in wanted]
+        got = cosmos_lora_targets(k, include_cross_attn=include_cross_attn, include_mlp=include_mlp)
+        assert sorted(got) == sorted(expected) and len(got) == len(set(got))
+        assert len(got) == k * (4 + 4 * include_cross_attn + 2 * include_mlp)
+        modules = dict(net.named_modules())
+        assert all(isinstance(modules[n], torch.nn.Linear) for n in got)
 
 
 class TestConfig:
@@ -141,7 +185,45 @@ class TestConfig:
         assert cosmos_params == cosmos.COSMOS_2B_PARAMETERS
         assert net.x_embedder.proj[1].weight.shape == (2048, 72)
 
+    @needs_cosmos
+    def test_2b_count_equals_diffusers_on_meta(self):
+        """The published figure is also diffusers' CosmosTransformer3DModel at the 2B config."""
+        with torch.device("meta"):
+            ref = diffusers.CosmosTransformer3DModel(**diffusers_config(cosmos_2b_config()))
+        assert sum(p.numel() for p in ref.parameters()) == cosmos.COSMOS_2B_PARAMETERS
 
+    @pytest.mark.parametrize("name", ["paper", "paper_sim"])
+    def test_paper_preset_counts(self, name, capsys):
+        """``paper`` on meta: world model = Cosmos 2B + the AWP additions (view embeddings, state and
+        pooled-text MLPs), each counted from its shape here; the figures are printed."""
+        from awp_rl.modules import AdaWorldPolicy, ConvAutoencoderTokenizer
+
+        state_dim, d, text, views = 2, 2048, 1024, 4
+        with torch.device("meta"):  # the paper's tokenizer is the Wan2.1 VAE (any 16-channel one would do)
+            tokenizer = WanVAETokenizer() if diffusers is not None else ConvAutoencoderTokenizer(latent_channels=16)
+        policy = AdaWorldPolicy.from_preset(name, tokenizer=tokenizer, state_dim=state_dim,
+                                            with_force=name == "paper", device="meta")
+        wm_net = policy.net("world_model")
+        assert all(p.is_meta for p in policy.parameters())
+        linear = lambda i, o: i * o + o  # noqa: E731 - conditioning MLPs have biases
+        additions = {"view_embed": views * d,
+                     "cond_embedder.state_mlp": linear(state_dim, d) + linear(d, d),
+                     "cond_embedder.text_mlp": linear(text, d) + linear(d, d)}
+        got = {k: sum(p.numel() for n, p in wm_net.named_parameters() if n.startswith(k)) for k in additions}
+        assert got == additions
+        counts = policy.parameter_counts()
+        assert counts["world_model"] == cosmos.COSMOS_2B_PARAMETERS + sum(additions.values()) == 1_966_919_680
+        if name == "paper":  # 0.4 B action expert and force predictor
+            assert 0.39e9 < counts["action"] < 0.41e9 and 0.39e9 < counts["force"] < 0.41e9
+        else:  # simulation: 0.6 B action expert, no force stream
+            assert 0.59e9 < counts["action"] < 0.61e9 and "force" not in counts
+        with capsys.disabled():
+            print(f"\n{name} world model: {counts['world_model']:,} = Cosmos-Predict2-2B "
+                  f"{cosmos.COSMOS_2B_PARAMETERS:,} + AWP additions {sum(additions.values()):,} {additions}")
+            print(f"{name} parameter counts:", {k: f"{v:,}" for k, v in counts.items()})
+
+
+@needs_cosmos
 class TestLoad:
     def _net(self, text_dim=16):
         from awp_rl.modules.config import StreamConfig
@@ -194,7 +276,49 @@ class TestLoad:
         result = load_cosmos_checkpoint(net, tmp_path / "w.safetensors", strict=False)
         assert "blocks.1.mlp.layer2.weight" in result.missing and result.unexpected == ["blocks.0.extra.weight"]
 
+    @pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+    def test_file_round_trip_is_bit_identical(self, tmp_path, dtype):
+        """ours -> NVIDIA .pt -> diffusers safetensors folder -> ours, through real files and the loader."""
+        import json
 
+        src, dst = self._net().to(dtype), self._net().to(dtype)
+        g = torch.Generator().manual_seed(7)
+        with torch.no_grad():  # every weight random, the AWP additions included
+            for p in src.parameters():
+                p.copy_(torch.randn(p.shape, generator=g).to(dtype))
+        torch.save({"model": ours_to_nvidia(src.state_dict())}, tmp_path / "nvidia.pt")
+        nvidia = torch.load(tmp_path / "nvidia.pt", weights_only=True)["model"]
+        folder = tmp_path / "pipe" / "transformer"
+        folder.mkdir(parents=True)
+        safetensors_torch.save_file({k: v.contiguous() for k, v in ours_to_diffusers(nvidia_to_ours(nvidia)).items()},
+                                    str(folder / "diffusion_pytorch_model.safetensors"))
+        (folder / "config.json").write_text(json.dumps(diffusers_config(src.cfg)))
+        result = load_cosmos_checkpoint(dst, tmp_path / "pipe")
+        assert result.format == "diffusers" and not result.missing and not result.unexpected
+        theirs = dst.state_dict()
+        for k, v in src.state_dict().items():
+            assert theirs[k].dtype == v.dtype and torch.equal(theirs[k], v), k
+
+
+class TestWithoutExtra:
+    def test_entry_points_name_the_extra(self, monkeypatch, tmp_path):
+        from awp_rl.modules.config import StreamConfig
+        from awp_rl.modules.world_model import WorldModelNet
+
+        for module in ("diffusers", "safetensors", "safetensors.torch"):
+            monkeypatch.setitem(sys.modules, module, None)  # import -> ImportError
+        with pytest.raises(ImportError, match=r"'diffusers' for the Wan2.1 VAE tokenizer.*awp_rl\[cosmos\]"):
+            WanVAETokenizer(config={"base_dim": 16})
+        net = WorldModelNet(StreamConfig(dim=32, depth=1, num_heads=2, head_dim=16, in_channels=16))
+        (tmp_path / "w.safetensors").write_bytes(b"")
+        with pytest.raises(ImportError, match=r"'safetensors' for loading Cosmos.*awp_rl\[cosmos\]"):
+            load_cosmos_checkpoint(net, tmp_path / "w.safetensors")
+        # NVIDIA .pt checkpoints and the key maps need no extra
+        torch.save(ours_to_nvidia(net.state_dict()), tmp_path / "w.pt")
+        assert load_cosmos_checkpoint(net, tmp_path / "w.pt").format == "nvidia"
+
+
+@needs_cosmos
 class TestWanVAETokenizer:
     def test_encode_decode_shapes_and_normalisation(self):
         torch.manual_seed(0)
@@ -265,21 +389,16 @@ PARITY_CASES = {
 }
 
 
+@needs_cosmos
 @pytest.mark.usefixtures("_no_torchvision")
 @pytest.mark.parametrize("case", list(PARITY_CASES))
 def test_world_model_matches_diffusers(case):
-    from awp_rl.modules.config import StreamConfig
     from awp_rl.modules.world_model import WorldModelNet
 
     overrides, b, tt, h, w, n_cond, use_padding = PARITY_CASES[case]
     ref = _make_diffusers(seed=4, **overrides)
     c = ref.config
-    cfg = StreamConfig(dim=c.num_attention_heads * c.attention_head_dim, depth=c.num_layers,
-                       num_heads=c.num_attention_heads, head_dim=c.attention_head_dim, mlp_ratio=c.mlp_ratio,
-                       adaln_lora_dim=c.adaln_lora_dim, in_channels=c.in_channels - 1, out_channels=c.out_channels,
-                       patch_size=tuple(c.patch_size), rope_scale=tuple(c.rope_scale),
-                       max_size=tuple(m // p for m, p in zip(c.max_size, c.patch_size)), text_dim=c.text_embed_dim,
-                       concat_padding_mask=True, qk_norm_eps=1e-6)
+    cfg = _stream_config(c)
     assert diffusers_config(cfg) == {k: (tuple(v) if isinstance(v, list) else v)
                                       for k, v in c.items() if k in diffusers_config(cfg)}
     net = WorldModelNet(cfg).eval()

@@ -367,29 +367,31 @@ def diffusers_config(cfg) -> dict[str, Any]:
 
 
 def cosmos_lora_targets(
-    num_blocks: int = 4,
+    num_layers: int = 4,
+    include_cross_attn: bool = True,
+    include_mlp: bool = False,
     *,
-    self_attn: bool = True,
-    cross_attn: bool = True,
-    mlp: bool = False,
     prefix: str = "",
 ) -> list[str]:
-    """Module names for LoRA on the first ``num_blocks`` blocks (paper: rank 16, first 4 layers).
+    """Module names for LoRA on the first ``num_layers`` Cosmos blocks (paper: rank 16, first 4 layers).
 
-    Attention projections ``q_proj, k_proj, v_proj, output_proj`` of self- and cross-attention,
-    and optionally ``mlp.layer1, mlp.layer2``. ``prefix`` is the WorldModelNet's name inside a
-    larger module (e.g. ``"world_model.net."``) so that other streams' blocks are not matched.
+    The self-attention projections ``q_proj, k_proj, v_proj, output_proj``; with
+    ``include_cross_attn`` the same four of the cross-attention to text; with ``include_mlp``
+    ``mlp.layer1, mlp.layer2``. Norms and adaLN modulation are never targets. ``prefix`` is the
+    WorldModelNet's name inside a larger module (``"streams.world_model.module."`` in an
+    AdaWorldPolicy): peft matches a target by name suffix, so without it the other streams'
+    identically named blocks would match too.
 
-    >>> cosmos_lora_targets(1, cross_attn=False)[-2:]
-    ['blocks.0.self_attn.v_proj', 'blocks.0.self_attn.output_proj']
+    >>> cosmos_lora_targets(1, include_cross_attn=False)
+    ['blocks.0.self_attn.q_proj', 'blocks.0.self_attn.k_proj', 'blocks.0.self_attn.v_proj', 'blocks.0.self_attn.output_proj']
     """
-    if num_blocks < 0:
-        raise ValueError(f"num_blocks must be >= 0, got {num_blocks}")
-    layers = [a for a, on in (("self_attn", self_attn), ("cross_attn", cross_attn)) if on]
+    if not isinstance(num_layers, int) or num_layers < 0:
+        raise ValueError(f"num_layers must be an int >= 0, got {num_layers!r}")
+    layers = ["self_attn"] + (["cross_attn"] if include_cross_attn else [])
     names = []
-    for i in range(num_blocks):
+    for i in range(num_layers):
         for layer in layers:
             names += [f"{prefix}blocks.{i}.{layer}.{p}" for p in ("q_proj", "k_proj", "v_proj", "output_proj")]
-        if mlp:
+        if include_mlp:
             names += [f"{prefix}blocks.{i}.mlp.layer1", f"{prefix}blocks.{i}.mlp.layer2"]
     return names

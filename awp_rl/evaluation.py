@@ -1,0 +1,609 @@
+"""Evaluate policies on fixed seeds: the PushT score, success rates and a whole results table.
+
+The score (REFERENCE §5, the "IoU" of Diffusion Policy, UVA and the paper) is the mean over the
+evaluation seeds of each episode's maximum reward; the success rate is the fraction of episodes
+whose ``is_success`` flag was raised. Every evaluation episode ``i`` starts from
+``env.set_seed(seeds[i])`` and a reset, so the same seeds give the same scenes, shifts included.
+
+How episodes run::
+
+    env_factory(seed) --> worker env + EvalSeeds (re-seed before each reset, write "eval_seed")
+                                    + InitTracker ("is_init" for chunk actors)
+                                    + StepCounter(max_steps)
+    num_envs == 1: that env;  num_envs > 1: SerialEnv / ParallelEnv of workers, seeds dealt round robin
+    loop: actor(td) -> clamp to the action spec -> env.step_and_maybe_reset -> per-slot records
+
+* :func:`evaluate_policy` — an :class:`~awp_rl.modules.AdaWorldPolicy` (mode I through
+  ``awp_rl.collectors.actor.make_chunk_actor``) or any TorchRL actor writing one env action per step.
+* :func:`evaluate_random` — uniform random actions in the action spec, the floor of every table.
+* :func:`evaluate_suite` — methods × domains → :class:`SuiteRow` list (written out by
+  :mod:`awp_rl.results`); :func:`pusht_domains` / :func:`contact_domains` build the domains.
+
+Evaluation seeds must be disjoint from demonstration seeds: :func:`check_eval_seeds` rejects seeds
+at or above :data:`~awp_rl.envs.pusht_expert.DEMO_SEED_OFFSET` and any seed of ``demo_seeds``.
+"""
+from __future__ import annotations
+
+import contextlib
+import functools
+import math
+import time
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from tensordict.utils import NestedKey
+from torchrl.data import Composite, Unbounded
+from torchrl.envs import Compose, EnvBase, InitTracker, ParallelEnv, SerialEnv, StepCounter, Transform, TransformedEnv
+
+__all__ = [
+    "DEMO_SEED_OFFSET",
+    "EpisodeRecord",
+    "EvalResult",
+    "Method",
+    "SuiteRow",
+    "EvalSeeds",
+    "RandomActor",
+    "check_eval_seeds",
+    "evaluate_policy",
+    "evaluate_random",
+    "evaluate_suite",
+    "pusht_domains",
+    "contact_domains",
+]
+
+DEMO_SEED_OFFSET = 100_000
+"""First demonstration seed (the same value as :data:`awp_rl.envs.pusht_expert.DEMO_SEED_OFFSET`,
+repeated here so that evaluation does not import the PushT expert)."""
+EnvFactory = Callable[[int], EnvBase]
+
+
+# ---------------------------------------------------------------------------------------------
+# results
+# ---------------------------------------------------------------------------------------------
+@dataclass
+class EpisodeRecord:
+    """One evaluation episode.
+
+    Attributes:
+        seed: the seed the episode was reset from.
+        max_reward: the largest reward of the episode (the per-episode PushT score).
+        success: whether ``is_success`` (or the configured success key) was raised.
+        steps: env steps taken.
+        total_reward: sum of the rewards.
+        score: the largest value of the score key (``max_reward`` unless another key, e.g.
+            ``"coverage"``, was asked for).
+    """
+
+    seed: int
+    max_reward: float
+    success: bool
+    steps: int
+    total_reward: float = 0.0
+    score: float | None = None
+
+    def __post_init__(self):
+        if self.score is None:
+            self.score = self.max_reward
+
+
+@dataclass
+class EvalResult:
+    """Outcome of evaluating one policy in one domain.
+
+    Attributes:
+        score: mean over episodes of :attr:`EpisodeRecord.score`.
+        success_rate: fraction of successful episodes.
+        episodes: one :class:`EpisodeRecord` per seed, in seed order.
+        wall_time_s: seconds spent (env + policy).
+        info: free-form metadata (method, domain, sampler steps ...).
+
+    >>> r = EvalResult.from_episodes([EpisodeRecord(0, 1.0, True, 40), EpisodeRecord(1, 0.5, False, 300)], 2.0)
+    >>> r.score, r.success_rate, r.to_dict()["n_episodes"]
+    (0.75, 0.5, 2)
+    """
+
+    score: float
+    success_rate: float
+    episodes: list[EpisodeRecord]
+    wall_time_s: float
+    info: dict = field(default_factory=dict)
+
+    @classmethod
+    def from_episodes(cls, episodes: Sequence[EpisodeRecord], wall_time_s: float, **info) -> "EvalResult":
+        episodes = sorted(episodes, key=lambda e: e.seed)
+        if not episodes:
+            raise ValueError("EvalResult needs at least one episode")
+        n = len(episodes)
+        return cls(score=sum(e.score for e in episodes) / n, success_rate=sum(bool(e.success) for e in episodes) / n,
+                   episodes=list(episodes), wall_time_s=float(wall_time_s), info=dict(info))
+
+    @property
+    def n_episodes(self) -> int:
+        return len(self.episodes)
+
+    @property
+    def score_sem(self) -> float:
+        """Standard error of the mean score (0 with one episode)."""
+        n = self.n_episodes
+        if n < 2:
+            return 0.0
+        var = sum((e.score - self.score) ** 2 for e in self.episodes) / (n - 1)
+        return math.sqrt(var / n)
+
+    @property
+    def env_steps(self) -> int:
+        return sum(e.steps for e in self.episodes)
+
+    def to_dict(self) -> dict[str, Any]:
+        """A JSON-serialisable dict (the raw results file holds these)."""
+        return {"score": self.score, "score_sem": self.score_sem, "success_rate": self.success_rate,
+                "n_episodes": self.n_episodes, "env_steps": self.env_steps, "wall_time_s": self.wall_time_s,
+                "info": dict(self.info), "episodes": [asdict(e) for e in self.episodes]}
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> "EvalResult":
+        episodes = [EpisodeRecord(**e) for e in data["episodes"]]
+        return cls(score=float(data["score"]), success_rate=float(data["success_rate"]), episodes=episodes,
+                   wall_time_s=float(data["wall_time_s"]), info=dict(data.get("info", {})))
+
+
+# ---------------------------------------------------------------------------------------------
+# seeds
+# ---------------------------------------------------------------------------------------------
+def check_eval_seeds(seeds: Iterable[int], demo_seeds: Iterable[int] | None = None) -> list[int]:
+    """Validate evaluation seeds: ints in ``[0, DEMO_SEED_OFFSET)``, no repeats, none in ``demo_seeds``.
+
+    >>> check_eval_seeds(range(3))
+    [0, 1, 2]
+    >>> check_eval_seeds([DEMO_SEED_OFFSET])
+    Traceback (most recent call last):
+    ...
+    ValueError: evaluation seeds must be in [0, 100000) (demonstrations use seeds >= 100000); got [100000]
+    """
+    seeds = [int(s) for s in seeds]
+    if not seeds:
+        raise ValueError("need at least one evaluation seed")
+    bad = [s for s in seeds if not 0 <= s < DEMO_SEED_OFFSET]
+    if bad:
+        raise ValueError(f"evaluation seeds must be in [0, {DEMO_SEED_OFFSET}) (demonstrations use seeds >= "
+                         f"{DEMO_SEED_OFFSET}); got {bad[:5]}")
+    if len(set(seeds)) != len(seeds):
+        dup = sorted({s for s in seeds if seeds.count(s) > 1})
+        raise ValueError(f"evaluation seeds repeat: {dup[:5]}")
+    if demo_seeds is not None:
+        common = sorted(set(seeds) & {int(s) for s in demo_seeds})
+        if common:
+            raise ValueError(f"evaluation seeds overlap the demonstration seeds: {common[:5]}")
+    return seeds
+
+
+class EvalSeeds(Transform):
+    """Re-seed the wrapped env from a fixed list before every reset; write the seed to ``eval_seed``.
+
+    Reset ``k`` calls ``env.set_seed(seeds[k])`` on the env under this transform, so each episode
+    equals a fresh ``env.set_seed(seeds[k]); env.reset()`` (PushT's shifts restart their streams
+    on a re-seed). Resets past the list are unseeded and tagged ``eval_seed = -1``.
+
+    >>> from awp_rl.envs.pusht import make_pusht_env
+    >>> env = TransformedEnv(make_pusht_env(obs_keys=("state",)), EvalSeeds([3, 4]), auto_unwrap=False)
+    >>> int(env.reset()["eval_seed"]), int(env.reset()["eval_seed"]), int(env.reset()["eval_seed"])
+    (3, 4, -1)
+    """
+
+    def __init__(self, seeds: Sequence[int], out_key: NestedKey = "eval_seed"):
+        super().__init__(in_keys=[], out_keys=[out_key])
+        self.seeds = [int(s) for s in seeds]
+        self.out_key = out_key
+        self.resets = 0
+        self._current = -1
+
+    def _reset_env_preprocess(self, tensordict):
+        seed = self.seeds[self.resets] if self.resets < len(self.seeds) else None
+        self.resets += 1
+        self._current = -1 if seed is None else seed
+        if seed is not None:
+            self.parent.base_env.set_seed(seed)
+        return tensordict
+
+    def _tag(self, td: TensorDictBase) -> TensorDictBase:
+        td.set(self.out_key, torch.tensor([self._current], dtype=torch.int64, device=td.device))
+        return td
+
+    def _reset(self, tensordict, tensordict_reset):
+        return self._tag(tensordict_reset)
+
+    def _step(self, tensordict, next_tensordict):
+        return self._tag(next_tensordict)
+
+    def transform_observation_spec(self, observation_spec: Composite) -> Composite:
+        observation_spec[self.out_key] = Unbounded((1,), dtype=torch.int64, device=observation_spec.device)
+        return observation_spec
+
+
+def _worker(env_factory: EnvFactory, seeds: Sequence[int], max_steps: int) -> EnvBase:
+    env = env_factory(int(seeds[0]))
+    transforms: list[Transform] = [EvalSeeds(seeds)]
+    if "is_init" not in env.observation_spec.keys():
+        transforms.append(InitTracker())
+    transforms.append(StepCounter(max_steps=max_steps, step_count_key="eval_step_count"))
+    return TransformedEnv(env, Compose(*transforms), auto_unwrap=False)
+
+
+def _make_env(env_factory: EnvFactory, seeds: list[int], max_steps: int, num_envs: int, parallel: bool) -> EnvBase:
+    num_envs = max(1, min(int(num_envs), len(seeds)))
+    makers = [functools.partial(_worker, env_factory, seeds[i::num_envs], max_steps) for i in range(num_envs)]
+    cls = ParallelEnv if parallel and num_envs > 1 else SerialEnv  # a batch dim even for one env
+    return cls(num_envs, makers, serial_for_single=True)
+
+
+# ---------------------------------------------------------------------------------------------
+# actors
+# ---------------------------------------------------------------------------------------------
+class RandomActor(TensorDictModuleBase):
+    """Uniform random actions in a bounded action spec, from its own seeded generator.
+
+    >>> from torchrl.data import Bounded
+    >>> from tensordict import TensorDict
+    >>> actor = RandomActor(Bounded(0.0, 512.0, (2,)), seed=0)
+    >>> a = actor(TensorDict(batch_size=[4]))["action"]
+    >>> a.shape, bool(((a >= 0) & (a <= 512)).all())
+    (torch.Size([4, 2]), True)
+    """
+
+    def __init__(self, action_spec, seed: int = 0, action_key: NestedKey = "action"):
+        super().__init__()
+        space = getattr(action_spec, "space", None)
+        low, high = getattr(space, "low", None), getattr(space, "high", None)
+        if low is None or high is None:
+            raise TypeError(f"RandomActor needs a bounded action spec, got {type(action_spec).__name__}")
+        self.low = low.expand(action_spec.shape).float().clone()  # [A] (bounds of one env)
+        self.high = high.expand(action_spec.shape).float().clone()
+        self.generator = torch.Generator().manual_seed(int(seed))
+        self.action_key = action_key
+        self.in_keys, self.out_keys = [], [action_key]
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        u = torch.rand(*tensordict.batch_size, *self.low.shape, generator=self.generator)
+        tensordict.set(self.action_key, (self.low + u * (self.high - self.low)).to(tensordict.device))
+        return tensordict
+
+
+def _is_awp(policy) -> bool:
+    from awp_rl.modules.policy import AdaWorldPolicy
+
+    return isinstance(policy, AdaWorldPolicy)
+
+
+@contextlib.contextmanager
+def _eval_mode(policy):
+    """``policy.eval()`` for the evaluation, the previous mode restored afterwards."""
+    was_training = getattr(policy, "training", False)
+    if isinstance(policy, torch.nn.Module):
+        policy.eval()
+    try:
+        yield
+    finally:
+        if was_training:
+            policy.train()
+
+
+def _actor(policy, n_action_steps: int | None, num_steps: int | None):
+    if not _is_awp(policy):
+        if num_steps is not None:
+            raise ValueError(f"num_steps={num_steps} applies to an AdaWorldPolicy, got {type(policy).__name__}")
+        return policy
+    if n_action_steps is None:
+        raise ValueError("n_action_steps is required for an AdaWorldPolicy")
+    from awp_rl.collectors.actor import make_chunk_actor
+
+    return make_chunk_actor(policy, int(n_action_steps), num_steps=num_steps)
+
+
+# ---------------------------------------------------------------------------------------------
+# the episode loop
+# ---------------------------------------------------------------------------------------------
+def _bounds(env: EnvBase):
+    space = getattr(env.action_spec, "space", None)
+    low, high = getattr(space, "low", None), getattr(space, "high", None)
+    return (low, high) if low is not None and high is not None else (None, None)
+
+
+def _flat(td: TensorDictBase, key: NestedKey, n: int, default=None) -> torch.Tensor | None:
+    value = td.get(key, None)
+    if value is None:
+        return default
+    return value.reshape(n, -1)[:, -1]  # one value per slot (a frame history keeps the newest last)
+
+
+def _run_episodes(env: EnvBase, actor, seeds: list[int], *, success_key: NestedKey, score_key: NestedKey | None,
+                  progress: bool, desc: str) -> list[EpisodeRecord]:
+    n = max(1, env.batch_size.numel())
+    low, high = _bounds(env)
+    action_key = env.action_key
+    wanted = set(seeds)
+    records: dict[int, EpisodeRecord] = {}
+    max_r = torch.full((n,), -math.inf)
+    best = torch.full((n,), -math.inf)
+    total = torch.zeros(n)
+    steps = torch.zeros(n, dtype=torch.long)
+    success = torch.zeros(n, dtype=torch.bool)
+    bar = _bar(len(seeds), progress, desc)
+    td = env.reset()
+    with torch.no_grad():
+        while len(records) < len(wanted):
+            td = actor(td)
+            if low is not None:
+                td.set(action_key, td.get(action_key).clamp(low.to(td.device), high.to(td.device)))
+            td, td_next = env.step_and_maybe_reset(td)
+            nxt = td.get("next")
+            reward = _flat(nxt, "reward", n).float().cpu()
+            score = reward if score_key is None else _flat(nxt, score_key, n).float().cpu()
+            max_r = torch.maximum(max_r, reward)
+            best = torch.maximum(best, score)
+            total += reward
+            steps += 1
+            flag = _flat(nxt, success_key, n)
+            if flag is not None:
+                success |= flag.bool().cpu()
+            seed = _flat(nxt, "eval_seed", n).cpu()
+            done = _flat(nxt, "done", n).bool().cpu()
+            for i in torch.nonzero(done).flatten().tolist():
+                s = int(seed[i])
+                if s in wanted and s not in records:
+                    records[s] = EpisodeRecord(seed=s, max_reward=float(max_r[i]), success=bool(success[i]),
+                                               steps=int(steps[i]), total_reward=float(total[i]), score=float(best[i]))
+                    bar.update(1)
+                    bar.set_postfix(score=sum(r.score for r in records.values()) / len(records))
+                max_r[i] = best[i] = -math.inf
+                total[i], steps[i], success[i] = 0.0, 0, False
+            td = td_next
+    bar.close()
+    return [records[s] for s in seeds]
+
+
+def _bar(total: int, progress: bool, desc: str):
+    from tqdm.auto import tqdm
+
+    return tqdm(total=total, disable=not progress, desc=desc, unit="ep", leave=False)
+
+
+def evaluate_policy(policy, env_factory: EnvFactory, seeds: Iterable[int], *, n_action_steps: int | None,
+                    max_steps: int, num_envs: int = 1, num_steps: int | None = None, parallel: bool = False,
+                    success_key: NestedKey = "is_success", score_key: NestedKey | None = None,
+                    demo_seeds: Iterable[int] | None = None, progress: bool = False, **info) -> EvalResult:
+    """Run one episode per seed and score them.
+
+    Args:
+        policy: an :class:`~awp_rl.modules.AdaWorldPolicy` (executed in mode I by
+            ``awp_rl.collectors.actor.make_chunk_actor(policy, n_action_steps)``), or any TorchRL
+            actor (a callable ``td -> td``) that writes one env action per step; it may read
+            ``is_init`` (added to the env when missing) to reset its own state.
+        env_factory: ``env_factory(seed) -> env``; called once per worker (then re-seeded before
+            each reset, see :class:`EvalSeeds`). Pass a picklable callable with ``parallel=True``.
+        seeds: evaluation seeds (see :func:`check_eval_seeds`).
+
+    Keyword Args:
+        n_action_steps: actions of each sampled chunk executed before re-planning (AWP only).
+        max_steps: episode step limit.
+        num_envs: envs stepped together (a batched policy call per step); seeds are dealt to them
+            round robin.
+        num_steps: sampler (Euler) steps of an AdaWorldPolicy for this evaluation.
+        parallel: ``ParallelEnv`` (one process per env) instead of ``SerialEnv`` when ``num_envs > 1``.
+        success_key: boolean entry of the step output that marks success.
+        score_key: entry whose per-episode maximum is the score (default: the reward).
+        demo_seeds: demonstration seeds to check the evaluation seeds against.
+        progress: show a tqdm bar over episodes.
+        **info: stored in :attr:`EvalResult.info`.
+    """
+    seeds = check_eval_seeds(seeds, demo_seeds)
+    if int(max_steps) < 1:
+        raise ValueError(f"max_steps must be >= 1, got {max_steps}")
+    if not callable(policy):
+        raise TypeError(f"policy must be an AdaWorldPolicy or a callable actor, got {type(policy).__name__}")
+    awp = _is_awp(policy)
+    start = time.perf_counter()
+    with _eval_mode(policy):
+        actor = _actor(policy, n_action_steps, num_steps)
+        env = _make_env(env_factory, seeds, int(max_steps), num_envs, parallel)
+        try:
+            episodes = _run_episodes(env, actor, seeds, success_key=success_key, score_key=score_key,
+                                     progress=progress, desc=str(info.get("method", "eval")))
+        finally:
+            if not env.is_closed:
+                env.close()
+    meta = {"n_action_steps": n_action_steps, "max_steps": int(max_steps), "num_envs": int(num_envs)}
+    if awp:
+        meta["num_steps"] = int(num_steps or policy.num_steps)
+    return EvalResult.from_episodes(episodes, time.perf_counter() - start, **meta, **info)
+
+
+def evaluate_random(env_factory: EnvFactory, seeds: Iterable[int], max_steps: int, *, num_envs: int = 1,
+                    seed: int = 0, **kwargs) -> EvalResult:
+    """The random-policy floor: uniform actions in the env's (bounded) action spec.
+
+    >>> from awp_rl.envs.pusht import make_pusht_env
+    >>> r = evaluate_random(lambda s: make_pusht_env(obs_keys=("state",), seed=s), [0, 1], max_steps=5)
+    >>> r.n_episodes, 0.0 <= r.score <= 1.0
+    (2, True)
+    """
+    seeds = check_eval_seeds(seeds, kwargs.pop("demo_seeds", None))
+    probe = env_factory(seeds[0])
+    try:
+        actor = RandomActor(probe.action_spec, seed=seed, action_key=probe.action_key)
+    finally:
+        probe.close()
+    kwargs.setdefault("method", "random")
+    return evaluate_policy(actor, env_factory, seeds, n_action_steps=None, max_steps=max_steps, num_envs=num_envs,
+                           **kwargs)
+
+
+# ---------------------------------------------------------------------------------------------
+# suites: methods x domains
+# ---------------------------------------------------------------------------------------------
+@dataclass
+class Method:
+    """One row of a results table.
+
+    Give either ``policy`` (evaluated by :func:`evaluate_policy`) or ``evaluate``
+    (``evaluate(env_factory, seeds, **suite_kwargs) -> EvalResult``, for protocols such as AdaOL or
+    for the random baseline).
+
+    Args:
+        name: row label (``"AWP"``, ``"AWP(ol)"``, ``"w/o world model supervision"`` ...).
+        policy: an AdaWorldPolicy or a TorchRL actor.
+        evaluate: a custom evaluation callable.
+        n_action_steps, num_steps: per-method overrides of the suite's settings.
+    """
+
+    name: str
+    policy: Any = None
+    evaluate: Callable[..., EvalResult] | None = None
+    n_action_steps: int | None = None
+    num_steps: int | None = None
+
+    def __post_init__(self):
+        if (self.policy is None) == (self.evaluate is None):
+            raise ValueError(f"Method {self.name!r}: give exactly one of policy= or evaluate=")
+
+
+@dataclass
+class SuiteRow:
+    """The result of one method in one domain."""
+
+    method: str
+    domain: str
+    result: EvalResult
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"method": self.method, "domain": self.domain, **self.result.to_dict()}
+
+    @classmethod
+    def from_dict(cls, data: Mapping[str, Any]) -> "SuiteRow":
+        rest = {k: v for k, v in data.items() if k not in ("method", "domain")}
+        return cls(str(data["method"]), str(data["domain"]), EvalResult.from_dict(rest))
+
+
+def random_method(name: str = "random", seed: int = 0) -> Method:
+    """The random baseline as a suite row."""
+
+    def evaluate(env_factory, seeds, *, max_steps, num_envs=1, **kwargs):
+        kwargs.pop("n_action_steps", None)
+        kwargs.pop("num_steps", None)
+        return evaluate_random(env_factory, seeds, max_steps, num_envs=num_envs, seed=seed, **kwargs)
+
+    return Method(name, evaluate=evaluate)
+
+
+def _as_method(name: str, spec) -> Method:
+    if isinstance(spec, Method):
+        return spec
+    if _is_awp(spec) or isinstance(spec, TensorDictModuleBase):
+        return Method(name, policy=spec)
+    if callable(spec):  # a custom evaluate(env_factory, seeds, **kwargs)
+        return Method(name, evaluate=spec)
+    raise TypeError(f"method {name!r}: expected a Method, a policy or an evaluate callable, got {type(spec).__name__}")
+
+
+def evaluate_suite(methods: Mapping[str, Any] | Sequence[Method], domains: Mapping[str, EnvFactory],
+                   seeds: Iterable[int], *, n_action_steps: int, max_steps: int, num_envs: int = 1,
+                   include_random: bool = True, progress: bool = True,
+                   on_row: Callable[[SuiteRow], None] | None = None, **kwargs) -> list[SuiteRow]:
+    """Evaluate every method in every domain on the same seeds (a results table, row by row).
+
+    Args:
+        methods: ``{name: policy | Method | evaluate callable}`` or a list of :class:`Method`.
+        domains: ``{name: env_factory}`` (:func:`pusht_domains`, :func:`contact_domains`).
+        seeds: evaluation seeds, shared by all cells.
+
+    Keyword Args:
+        n_action_steps, max_steps, num_envs: as :func:`evaluate_policy` (per-method overrides in
+            :class:`Method`).
+        include_random: add the random baseline (``"random"``) unless a method has that name.
+        progress: print one line per finished cell.
+        on_row: called with each :class:`SuiteRow` as soon as it is done (e.g. to save partial results).
+        **kwargs: passed to :func:`evaluate_policy` / the evaluate callables (``success_key`` ...).
+    """
+    seeds = check_eval_seeds(seeds, kwargs.get("demo_seeds"))
+    items = list(methods.items()) if isinstance(methods, Mapping) else [(m.name, m) for m in methods]
+    specs = [_as_method(name, spec) for name, spec in items]
+    if include_random and all(m.name != "random" for m in specs):
+        specs.append(random_method())
+    if not domains:
+        raise ValueError("evaluate_suite needs at least one domain")
+    rows = []
+    for method in specs:
+        for domain, factory in domains.items():
+            common = dict(kwargs, max_steps=max_steps, num_envs=num_envs, method=method.name, domain=domain)
+            steps = method.n_action_steps or n_action_steps
+            if method.policy is not None:
+                result = evaluate_policy(method.policy, factory, seeds, n_action_steps=steps,
+                                         num_steps=method.num_steps, **common)
+            else:
+                result = method.evaluate(factory, seeds, n_action_steps=steps, num_steps=method.num_steps, **common)
+                result.info.setdefault("method", method.name)
+                result.info.setdefault("domain", domain)
+            row = SuiteRow(method.name, domain, result)
+            rows.append(row)
+            if progress:
+                print(f"[eval] {method.name:>28s} | {domain:<10s} score {result.score:.3f} "
+                      f"success {result.success_rate:.2f} ({result.n_episodes} seeds, {result.wall_time_s:.0f}s)",
+                      flush=True)
+            if on_row is not None:
+                on_row(row)
+    return rows
+
+
+# ---------------------------------------------------------------------------------------------
+# domains
+# ---------------------------------------------------------------------------------------------
+def _pusht_env(seed: int, shift=None, **kwargs) -> EnvBase:
+    from awp_rl.envs.pusht import make_pusht_env
+
+    return make_pusht_env(seed=seed, shift=shift, **kwargs)
+
+
+def pusht_domains(shifts: Sequence[str] = ("texture", "light", "color"), original: bool = True,
+                  **env_kwargs) -> dict[str, EnvFactory]:
+    """``{"original": ..., "texture": ..., "light": ..., "color": ...}`` PushT env factories (picklable).
+
+    Args:
+        shifts: visual shifts of :func:`awp_rl.envs.pusht.make_shift`, one domain each.
+        original: include the unshifted domain first.
+        **env_kwargs: passed to :func:`~awp_rl.envs.pusht.make_pusht_env` (``image_size``,
+            ``history``, ``obs_keys``, ``shift_strength`` ...).
+
+    >>> sorted(pusht_domains(image_size=32))
+    ['color', 'light', 'original', 'texture']
+    """
+    domains = {"original": functools.partial(_pusht_env, **env_kwargs)} if original else {}
+    for name in shifts:
+        domains[name] = functools.partial(_pusht_env, shift=name, **env_kwargs)
+    return domains
+
+
+def _contact_env(seed: int, shift=None, **kwargs) -> EnvBase:
+    from awp_rl.envs.contact import make_contact_env
+
+    return make_contact_env(seed=seed, shift=shift, **kwargs)
+
+
+def contact_domains(shifts: Mapping[str, Any] | None = None, original: bool = True,
+                    **env_kwargs) -> dict[str, EnvFactory]:
+    """Contact-task env factories: the nominal domain and one per physical shift.
+
+    Args:
+        shifts: ``{name: ContactShift | {"tilt_deg": .., "friction": .., "mass_scale": ..}}``;
+            default: a tilted board, a slippery board and a heavier eraser.
+        original: include the nominal domain first.
+        **env_kwargs: passed to :func:`~awp_rl.envs.contact.make_contact_env`.
+    """
+    if shifts is None:
+        shifts = {"tilt": {"tilt_deg": 10.0}, "friction": {"friction": 0.2}, "mass": {"mass_scale": 3.0}}
+    domains = {"original": functools.partial(_contact_env, **env_kwargs)} if original else {}
+    for name, shift in shifts.items():
+        domains[name] = functools.partial(_contact_env, shift=shift, **env_kwargs)
+    return domains

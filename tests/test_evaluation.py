@@ -1,0 +1,152 @@
+"""Evaluation harness: scores, seeds, batched envs, suites."""
+import json
+
+import pytest
+import torch
+from tensordict.nn import TensorDictModuleBase
+
+pytest.importorskip("gym_pusht")
+
+from awp_rl.envs.pusht import make_pusht_env  # noqa: E402
+from awp_rl.evaluation import (DEMO_SEED_OFFSET, EpisodeRecord, EvalResult, EvalSeeds, Method,  # noqa: E402
+                               SuiteRow, check_eval_seeds, evaluate_policy, evaluate_random, evaluate_suite,
+                               pusht_domains)
+from awp_rl.modules import AdaWorldPolicy, PixelPatchTokenizer  # noqa: E402
+
+
+class _TowardsCentre(TensorDictModuleBase):
+    """Deterministic actor: move the agent a fixed step towards (256, 300) (pushes the block on some seeds)."""
+
+    in_keys, out_keys = ["state"], ["action"]
+
+    def forward(self, td):
+        state = td["state"].reshape(*td.batch_size, -1, 2)[..., -1, :]
+        target = torch.tensor([256.0, 300.0])
+        td.set("action", state + (target - state).clamp(-40, 40))
+        return td
+
+
+def _state_env(seed):
+    return make_pusht_env(obs_keys=("state",), seed=seed)
+
+
+def _manual(seed, actor, max_steps):
+    """Reference: a fresh env per seed, stepped by hand."""
+    env = _state_env(seed)
+    td = env.reset()
+    rewards = []
+    for _ in range(max_steps):
+        td = env.step(actor(td))
+        rewards.append(float(td["next", "reward"]))
+        if bool(td["next", "done"]):
+            break
+        td = td["next"]
+    return max(rewards), sum(rewards), len(rewards)
+
+
+def _tiny_policy():
+    torch.manual_seed(0)
+    return AdaWorldPolicy.from_preset("tiny", tokenizer=PixelPatchTokenizer(8), action_dim=2, state_dim=2, num_steps=2)
+
+
+def _pixel_env(seed, shift=None):
+    return make_pusht_env(image_size=32, history=2, seed=seed, shift=shift)
+
+
+def test_tiny_awp_policy_on_pusht():
+    policy = _tiny_policy()
+    policy.train()
+    result = evaluate_policy(policy, _pixel_env, [3, 1], n_action_steps=4, max_steps=6, num_steps=2, method="AWP")
+    assert [e.seed for e in result.episodes] == [1, 3]
+    assert all(e.steps == 6 for e in result.episodes)  # the eval step limit truncates
+    assert 0.0 <= result.score <= 1.0 and 0.0 <= result.success_rate <= 1.0
+    assert result.score == pytest.approx(sum(e.max_reward for e in result.episodes) / 2)
+    assert result.info["num_steps"] == 2 and result.info["method"] == "AWP"
+    assert policy.training  # the previous mode is restored
+    json.dumps(result.to_dict())
+
+
+def test_episodes_equal_fresh_seeded_envs_for_any_num_envs():
+    actor = _TowardsCentre()
+    seeds = [0, 5, 2]
+    expected = {s: _manual(s, actor, 25) for s in seeds}
+    assert len({v[0] for v in expected.values()}) > 1  # the seeds differ, so the check below can fail
+    for num_envs in (1, 2):
+        result = evaluate_policy(actor, _state_env, seeds, n_action_steps=None, max_steps=25, num_envs=num_envs)
+        got = {e.seed: (e.max_reward, e.total_reward, e.steps) for e in result.episodes}
+        for s in seeds:
+            assert got[s][0] == pytest.approx(expected[s][0])
+            assert got[s][1] == pytest.approx(expected[s][1], abs=1e-5)
+            assert got[s][2] == expected[s][2]
+
+
+def test_eval_seeds_rejects_demo_seeds_and_repeats():
+    from awp_rl.envs.pusht_expert import DEMO_SEED_OFFSET as EXPERT_OFFSET
+
+    assert DEMO_SEED_OFFSET == EXPERT_OFFSET
+    with pytest.raises(ValueError, match="demonstrations use seeds"):
+        check_eval_seeds([0, DEMO_SEED_OFFSET + 3])
+    with pytest.raises(ValueError, match="repeat"):
+        check_eval_seeds([1, 1])
+    with pytest.raises(ValueError, match="overlap"):
+        check_eval_seeds([4, 7], demo_seeds=range(5, 10))
+    with pytest.raises(ValueError, match="demonstrations use seeds"):
+        evaluate_random(_state_env, [DEMO_SEED_OFFSET], max_steps=2)
+    assert check_eval_seeds([2, 0]) == [2, 0]
+
+
+def test_eval_seeds_transform_tags_episodes():
+    from torchrl.envs import TransformedEnv
+
+    env = TransformedEnv(_state_env(None), EvalSeeds([7, 8]), auto_unwrap=False)
+    first = env.reset()
+    assert int(first["eval_seed"]) == 7
+    ref = _state_env(7).reset()
+    assert torch.equal(first["state"], ref["state"])  # re-seeding reproduces the scene
+    assert int(env.rand_step(first)["next", "eval_seed"]) == 7
+    assert int(env.reset()["eval_seed"]) == 8 and int(env.reset()["eval_seed"]) == -1
+
+
+def test_random_baseline_is_bounded_and_reproducible():
+    a = evaluate_random(_state_env, [0, 1], max_steps=10, seed=3)
+    b = evaluate_random(_state_env, [0, 1], max_steps=10, seed=3)
+    assert a.to_dict()["episodes"] == b.to_dict()["episodes"]
+    assert 0.0 <= a.score <= 1.0 and a.info["method"] == "random"
+
+
+def test_num_steps_needs_an_awp_policy():
+    with pytest.raises(ValueError, match="num_steps"):
+        evaluate_policy(_TowardsCentre(), _state_env, [0], n_action_steps=None, max_steps=2, num_steps=5)
+    with pytest.raises(ValueError, match="n_action_steps"):
+        evaluate_policy(_tiny_policy(), _pixel_env, [0], n_action_steps=None, max_steps=2)
+
+
+def test_suite_rows_cover_methods_and_domains():
+    policy = _tiny_policy()
+    domains = pusht_domains(shifts=("texture",), image_size=32, history=2)
+    seen = []
+    custom = Method("custom", evaluate=lambda factory, seeds, **kw: EvalResult.from_episodes(
+        [EpisodeRecord(s, 0.5, False, 1) for s in seeds], 0.0))
+    rows = evaluate_suite({"AWP": policy, "AWP 2 steps": Method("AWP 2 steps", policy=policy, num_steps=2),
+                           "custom": custom}, domains, [1], n_action_steps=4, max_steps=2, progress=False,
+                          on_row=seen.append)
+    cells = {(r.method, r.domain) for r in rows}
+    assert cells == {(m, d) for m in ("AWP", "AWP 2 steps", "custom", "random") for d in ("original", "texture")}
+    assert seen == rows
+    two = next(r for r in rows if r.method == "AWP 2 steps")
+    assert two.result.info["num_steps"] == 2
+    assert next(r for r in rows if r.method == "custom").result.score == 0.5
+    back = SuiteRow.from_dict(json.loads(json.dumps(rows[0].to_dict())))
+    assert back.result.score == rows[0].result.score and back.domain == rows[0].domain
+
+
+def test_eval_result_summary():
+    r = EvalResult.from_episodes([EpisodeRecord(2, 0.2, False, 300), EpisodeRecord(1, 1.0, True, 50)], 1.5)
+    assert [e.seed for e in r.episodes] == [1, 2]
+    assert r.score == pytest.approx(0.6) and r.success_rate == 0.5 and r.env_steps == 350
+    assert r.score_sem == pytest.approx(0.4)
+    with pytest.raises(ValueError):
+        EvalResult.from_episodes([], 0.0)
+    with pytest.raises(ValueError, match="exactly one"):
+        Method("x")
+    assert EvalResult.from_dict(r.to_dict()).to_dict() == r.to_dict()

@@ -1,0 +1,156 @@
+"""Results writers: markdown table, JSON, plots, imagination grids."""
+import json
+import zlib
+
+import numpy as np
+import pytest
+import torch
+from tensordict import TensorDict
+
+from awp_rl.evaluation import EpisodeRecord, EvalResult, SuiteRow
+from awp_rl.results import (adaol_gains, encode_png, imagination_grid, load_results, plot_adaol_trials, plot_scores,
+                            results_dir, results_table, save_imagination_grid, write_results)
+
+METHODS = ("AWP", "AWP(ol)", "random")
+DOMAINS = ("original", "texture", "light", "color")
+
+
+def _rows():
+    g = torch.Generator().manual_seed(0)
+    rows = []
+    base = {"AWP": 0.7, "AWP(ol)": 0.75, "random": 0.1}
+    for m in METHODS:
+        for j, d in enumerate(DOMAINS):
+            scores = torch.rand(4, generator=g) * 0.04 + base[m] - 0.05 * j
+            eps = [EpisodeRecord(s, float(x), bool(x > 0.8), 100 + s) for s, x in enumerate(scores.clamp(0, 1))]
+            rows.append(SuiteRow(m, d, EvalResult.from_episodes(eps, 1.0, method=m, domain=d)))
+    return rows
+
+
+def _png_pixels(data: bytes) -> np.ndarray:
+    """Decode the PNGs written by encode_png (filter 0, RGB8) without an image library."""
+    assert data[:8] == b"\x89PNG\r\n\x1a\n"
+    pos, idat, size = 8, b"", None
+    while pos < len(data):
+        n = int.from_bytes(data[pos:pos + 4], "big")
+        tag, body = data[pos + 4:pos + 8], data[pos + 8:pos + 8 + n]
+        assert zlib.crc32(tag + body) == int.from_bytes(data[pos + 8 + n:pos + 12 + n], "big")
+        if tag == b"IHDR":
+            size = (int.from_bytes(body[4:8], "big"), int.from_bytes(body[:4], "big"))
+        elif tag == b"IDAT":
+            idat += body
+        pos += 12 + n
+    raw = np.frombuffer(zlib.decompress(idat), np.uint8).reshape(size[0], 1 + 3 * size[1])
+    assert (raw[:, 0] == 0).all()
+    return raw[:, 1:].reshape(size[0], size[1], 3)
+
+
+def test_table_layout_matches_the_paper():
+    table = results_table(_rows())
+    lines = table.splitlines()
+    assert lines[0] == "| method | original | texture | random light | random color |"
+    assert [line.split("|")[1].strip() for line in lines[2:]] == list(METHODS)
+    best = [c for c in lines[3].split("|")[2:-1]]  # AWP(ol) is best everywhere in these rows
+    assert all(c.strip().startswith("**") for c in best)
+    assert "(" in lines[2] and "**" not in lines[4]
+    subset = results_table(_rows(), methods=["random"], domains=["light"], success=False, sem=True)
+    assert subset.splitlines()[2].startswith("| random | ") and "±" in subset and "(" not in subset.splitlines()[2]
+
+
+def test_write_results_markdown_and_json_roundtrip(tmp_path):
+    out = results_dir("pusht", tmp_path)
+    paths = write_results(_rows(), out, title="Variant PushT", meta={"seeds": 4, "preset": "tiny"})
+    md = paths["md"].read_text()
+    assert md.startswith("# Variant PushT") and "| method | original |" in md
+    assert "AdaOL (AWP(ol) vs AWP" in md and "4 seeds" in md
+    rows, meta = load_results(paths["json"])
+    assert meta["preset"] == "tiny" and len(meta["adaol_gains"]) == 4
+    assert [(r.method, r.domain) for r in rows] == [(r.method, r.domain) for r in _rows()]
+    assert rows[5].result.to_dict() == _rows()[5].result.to_dict()
+    assert not list(out.glob(".*.tmp"))  # no temporary files left behind
+    json.loads(paths["json"].read_text())
+    with pytest.raises(ValueError, match="not a results file"):
+        (tmp_path / "bad.json").write_text("[]")
+        load_results(tmp_path / "bad.json")
+
+
+def test_adaol_gains():
+    gains = {g["domain"]: g for g in adaol_gains(_rows())}
+    assert set(gains) == set(DOMAINS)
+    for g in gains.values():
+        assert g["gain"] == pytest.approx(g["adapted"] - g["base"]) and g["n_seeds"] == 4 and g["gain_sem"] > 0
+    assert adaol_gains(_rows(), base="AWP", adapted="missing") == []
+
+
+def test_png_encoder_roundtrip(tmp_path):
+    img = torch.randint(0, 256, (3, 5, 7), dtype=torch.uint8)
+    np.testing.assert_array_equal(_png_pixels(encode_png(img)), img.permute(1, 2, 0).numpy())
+    PIL = pytest.importorskip("PIL.Image")
+    (tmp_path / "x.png").write_bytes(encode_png(img))
+    np.testing.assert_array_equal(np.asarray(PIL.open(tmp_path / "x.png").convert("RGB")), img.permute(1, 2, 0).numpy())
+    with pytest.raises(ValueError, match="uint8"):
+        encode_png(np.zeros((4, 4), np.uint8))
+
+
+def test_imagination_grid_rows_are_real_then_imagined(tmp_path):
+    real = torch.zeros(2, 3, 3, 6, 6, dtype=torch.uint8)  # [B, T_f, 3, H, W]
+    real[1] = 100
+    imagined = torch.full((2, 3, 3, 6, 6), 0.5)
+    grid = imagination_grid(real, imagined, gap=1)
+    h = 6
+    assert grid.shape == (3, 4 * h + 3 + 1, 3 * h + 2)
+    assert int(grid[0, 0, 0]) == 0  # sample 0, real
+    assert int(grid[0, h + 1, 0]) == 128  # sample 0, imagined (0.5 -> 128)
+    assert int(grid[0, 2 * (h + 1) + 1, 0]) == 100  # sample 1, real (after the wider gap)
+    assert int(grid[0, 0, h]) == 255  # the gap between frames
+    td = TensorDict({("next", "pixels"): real, ("next", "pixels_imagined"): imagined}, batch_size=[2])
+    path = save_imagination_grid(td, tmp_path / "grid.png", gap=1)
+    np.testing.assert_array_equal(_png_pixels(path.read_bytes()), grid.permute(1, 2, 0).numpy())
+    with pytest.raises(KeyError, match="imagine"):
+        save_imagination_grid(TensorDict({("next", "pixels"): real}, batch_size=[2]), tmp_path / "g.png")
+    with pytest.raises(ValueError, match="one shape"):
+        imagination_grid(real, imagined[:, :2])
+
+
+def test_imagination_grid_from_a_policy(tmp_path):
+    from awp_rl.modules import AdaWorldPolicy, PixelPatchTokenizer
+
+    torch.manual_seed(0)
+    policy = AdaWorldPolicy.from_preset("tiny", tokenizer=PixelPatchTokenizer(8), action_dim=2, state_dim=2, num_steps=2)
+    td = TensorDict({"pixels": torch.randint(0, 255, (2, 2, 3, 32, 32), dtype=torch.uint8),
+                     ("next", "pixels"): torch.randint(0, 255, (2, 2, 3, 32, 32), dtype=torch.uint8),
+                     "state": torch.randn(2, 2, 2), "action": torch.randn(2, 8, 2)}, batch_size=[2])
+    path = save_imagination_grid(td, tmp_path / "grid.png", policy=policy)
+    assert td["next", "pixels_imagined"].shape == (2, 2, 3, 32, 32)
+    assert _png_pixels(path.read_bytes()).shape == (4 * 32 + 4 * 2, 2 * 32 + 2, 3)
+
+
+def test_plots(tmp_path):
+    pytest.importorskip("matplotlib")
+    p = plot_scores(_rows(), tmp_path / "scores.png", title="PushT")
+    trials = {d: [{"trial": i + 1, "discrepancy": 1.0 / (i + 1), "score": 0.5, "adapt": i < 3} for i in range(6)]
+              for d in ("texture", "light")}
+    q = plot_adaol_trials(trials, tmp_path / "adaol.png")
+    for path in (p, q):
+        data = path.read_bytes()
+        assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 1000
+    with pytest.raises(ValueError, match="at least one trial"):
+        plot_adaol_trials([], tmp_path / "none.png")
+
+
+def test_plots_name_the_extra(monkeypatch, tmp_path):
+    import builtins
+
+    real_import = builtins.__import__
+
+    def no_matplotlib(name, *args, **kwargs):
+        if name.split(".")[0] == "matplotlib":
+            raise ImportError("no matplotlib")
+        return real_import(name, *args, **kwargs)
+
+    monkeypatch.setattr(builtins, "__import__", no_matplotlib)
+    import importlib
+
+    monkeypatch.setattr(importlib, "import_module", lambda name, *a: no_matplotlib(name))
+    with pytest.raises(ImportError, match=r"awp_rl\[plots\]"):
+        plot_scores(_rows(), tmp_path / "s.png")

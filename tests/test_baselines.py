@@ -1,0 +1,100 @@
+"""torchrl DiffusionActor baseline: training, acting, evaluation."""
+import pytest
+import torch
+from tensordict import TensorDict
+from torchrl.data import LazyTensorStorage
+
+from awp_rl.data.normalizers import Normalizers
+from awp_rl.baselines import DiffusionBaseline, make_diffusion_baseline, train_diffusion_baseline
+from awp_rl.data.windows import WindowKeys, make_window_sampler
+
+
+class _Fixed:
+    def __init__(self, td):
+        self.td = td
+
+    def sample(self):
+        return self.td
+
+
+def _batch(n=16):
+    g = torch.Generator().manual_seed(0)
+    state = torch.rand(n, 2, 2, generator=g)
+    return TensorDict(state=state, block_pose=torch.rand(n, 2, 3, generator=g),
+                      action=state[:, -1:].repeat(1, 4, 1) * 0.5, batch_size=[n])
+
+
+def _small(**kw):
+    return DiffusionBaseline({"state": 2, "block_pose": 3}, 2, history=2, horizon=4, num_steps=20, hidden=64, depth=2,
+                             clip_actions=False, **kw)
+
+
+def test_loss_decreases_and_samples_approach_the_demonstrations():
+    torch.manual_seed(0)
+    base = _small()
+    td = _batch()
+    torch.manual_seed(1)
+    before = (base(td.clone())["action_chunk"] - td["action"]).abs().mean()
+    losses = train_diffusion_baseline(base, _Fixed(td), 300, lr=1e-3)
+    assert len(losses) == 300
+    assert sum(losses[-20:]) / 20 < 0.6 * sum(losses[:20]) / 20
+    torch.manual_seed(1)
+    after = (base(td.clone())["action_chunk"] - td["action"]).abs().mean()
+    assert after < 0.5 * before
+    assert not base.training
+
+
+def test_actor_shapes_and_keys():
+    base = _small()
+    td = TensorDict(state=torch.randn(3, 2, 2), block_pose=torch.randn(3, 2, 3), batch_size=[3])
+    assert base(td)["action_chunk"].shape == (3, 4, 2)
+    one = TensorDict(state=torch.randn(2), block_pose=torch.randn(3), batch_size=[])
+    with pytest.raises(ValueError, match="expected"):
+        base(one)  # history 2 needs [T_c, D]
+    with pytest.raises(KeyError, match="block_pose"):
+        base(TensorDict(state=torch.randn(3, 2, 2), batch_size=[3]))
+    with pytest.raises(ValueError, match="n_action_steps"):
+        base.chunk_actor(5)
+
+
+def test_from_storage_normalises_and_round_trips_config():
+    n = 60
+    g = torch.Generator().manual_seed(0)
+    storage = LazyTensorStorage(n)
+    steps = TensorDict(episode=torch.arange(n) // 20, state=torch.rand(n, 2, generator=g) * 512,
+                       block_pose=torch.rand(n, 3, generator=g) * 512, action=torch.rand(n, 2, generator=g) * 512,
+                       batch_size=[n])
+    storage.set(range(n), steps)
+    base = make_diffusion_baseline(storage, history=2, horizon=4, num_steps=10, hidden=32, depth=1)
+    sampler = make_window_sampler(storage, 2, 4, batch_size=8, seed=0,
+                                  keys=WindowKeys(history=("state", "block_pose"), future=(), chunk_next=(), static=()))
+    batch = base.loss_input(sampler.sample())
+    assert batch["observation"].shape == (8, 2 * 5) and batch["action"].shape == (8, 8)
+    assert batch["observation"].abs().max() <= 1.0 + 1e-5 and batch["action"].abs().max() <= 1.0 + 1e-5
+    train_diffusion_baseline(base, sampler, 3)
+    clone = DiffusionBaseline.from_config(base.config())
+    clone.load_state_dict(base.state_dict())
+    td = sampler.sample()
+    torch.manual_seed(0)
+    a = base(td.clone())["action_chunk"]
+    torch.manual_seed(0)
+    b = clone(td.clone())["action_chunk"]
+    assert torch.equal(a, b)
+    assert a.min() >= 0.0 and a.max() <= 512.0 and a.std() > 1.0  # clipped to the demonstrated range
+    with pytest.raises(KeyError, match="block_pose"):
+        make_diffusion_baseline(storage, history=2, horizon=4, obs_keys=("state", "keypoints"))
+
+
+def test_evaluates_on_pusht():
+    pytest.importorskip("gym_pusht")
+    from awp_rl.envs.pusht import make_pusht_env
+    from awp_rl.evaluation import evaluate_policy
+
+    base = _small()
+    base.normalizers = Normalizers.from_data(
+        {"state": torch.tensor([[0.0, 0.0], [512.0, 512.0]]), "block_pose": torch.tensor([[0.0, 0.0, -3.2], [512.0, 512.0, 3.2]]),
+         "action": torch.tensor([[0.0, 0.0], [512.0, 512.0]])}, {"state": "minmax", "block_pose": "minmax", "action": "minmax"})
+    actor = base.chunk_actor(2)
+    result = evaluate_policy(actor, lambda s: make_pusht_env(obs_keys=("state", "block_pose"), history=2, seed=s),
+                             [0, 1], n_action_steps=None, max_steps=5, num_envs=2)
+    assert [e.steps for e in result.episodes] == [5, 5] and 0.0 <= result.score <= 1.0

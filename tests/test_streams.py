@@ -1,0 +1,137 @@
+"""Each stream alone as a TensorDictModule: default and remapped keys, output shapes, and the
+inputs it actually depends on (its own tokens, state, text)."""
+from dataclasses import replace
+
+import pytest
+import torch
+from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
+
+from awp_rl.modules import ActionExpert, ForcePredictor, WorldModel, preset
+
+
+def _randomise(module: torch.nn.Module, seed: int = 0) -> None:
+    """Non-zero weights everywhere (adaLN-Zero outputs exactly zero at init)."""
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for p in module.parameters():
+            p.copy_(torch.randn(p.shape, generator=g) * 0.1)
+
+
+def _inputs(prefix: str, b: int = 3, views: int = 1):
+    """(x, mask, t) of a stream: the world model [B, V, T, C, h, w], sequences [B, N, F]."""
+    g = torch.Generator().manual_seed(1)
+    if prefix == "world_model":
+        x = torch.randn(b, views, 4, 12, 4, 4, generator=g)
+        mask = torch.tensor([1.0, 1.0, 0.0, 0.0]).expand(b, views, 4).clone()
+    elif prefix == "action":
+        x, mask = torch.randn(b, 8, 2, generator=g), torch.zeros(b, 8)
+    else:
+        x, mask = torch.randn(b, 10, 6, generator=g), torch.cat([torch.ones(b, 2), torch.zeros(b, 8)], 1)
+    return x, mask, torch.rand(mask.shape, generator=g) * (1 - mask)
+
+
+STREAMS = {"world_model": WorldModel, "action": ActionExpert, "force": ForcePredictor}
+
+
+def _make(prefix: str, **cfg_overrides):
+    sizes = preset("tiny", latent_channels=12, state_dim=None)
+    cfg = {"world_model": sizes.world_model, "action": sizes.action_expert, "force": sizes.force_predictor}[prefix]
+    return STREAMS[prefix](replace(cfg, **cfg_overrides))
+
+
+@pytest.mark.parametrize("prefix", list(STREAMS))
+def test_default_keys_and_shapes(prefix):
+    stream = _make(prefix)
+    assert isinstance(stream, TensorDictModule)
+    assert set(stream.in_keys) == {(prefix, "x"), (prefix, "mask"), (prefix, "t")}
+    assert stream.out_keys == [(prefix, "velocity")]
+    x, mask, t = _inputs(prefix)
+    td = TensorDict({(prefix, "x"): x, (prefix, "mask"): mask, (prefix, "t"): t}, batch_size=[3])
+    out = stream(td)
+    assert out is td and out[prefix, "velocity"].shape == x.shape
+
+
+def test_world_model_multi_view_shapes():
+    stream = _make("world_model")
+    _randomise(stream)
+    x, mask, t = _inputs("world_model", views=2)
+    v = stream(TensorDict({("world_model", "x"): x, ("world_model", "mask"): mask, ("world_model", "t"): t},
+                          batch_size=[3]))["world_model", "velocity"]
+    assert v.shape == (3, 2, 4, 12, 4, 4)
+    # views are distinguished (view embedding): the same latents in both views give different velocities
+    same = x[:, :1].expand_as(x).clone()
+    v_same = stream.module(same, mask, t)
+    assert (v_same[:, 0] - v_same[:, 1]).abs().max() > 1e-4
+
+
+@pytest.mark.parametrize("prefix", list(STREAMS))
+def test_remapped_keys(prefix):
+    sizes_cfg = {"state_dim": 2}
+    stream_cls = STREAMS[prefix]
+    base = _make(prefix, **sizes_cfg)
+    in_keys = {"x": ("obs", "noisy"), "mask": "known", "t": ("obs", "time"), "state": ("robot", "q")}
+    stream = stream_cls(base.cfg, in_keys=in_keys, out_keys=[("pred", "v")])
+    assert set(stream.in_keys) == {("obs", "noisy"), "known", ("obs", "time"), ("robot", "q")}
+    x, mask, t = _inputs(prefix)
+    td = TensorDict({("obs", "noisy"): x, "known": mask, ("obs", "time"): t, ("robot", "q"): torch.randn(3, 2)},
+                    batch_size=[3])
+    assert stream(td)["pred", "v"].shape == x.shape
+    assert (prefix, "velocity") not in td.keys(True)
+
+
+@pytest.mark.parametrize("prefix", list(STREAMS))
+def test_state_and_text_keys_follow_the_config(prefix):
+    stream = _make(prefix, state_dim=2, text_pool_dim=16)
+    assert "state" in stream.in_keys and "text_embedding" in stream.in_keys
+    _randomise(stream)
+    x, mask, t = _inputs(prefix)
+    g = torch.Generator().manual_seed(2)
+    state, text = torch.randn(3, 2, generator=g), torch.randn(3, 5, 16, generator=g)
+    base = stream.module(x, mask, t, state, text)
+    assert (stream.module(x, mask, t, state + 1.0, text) - base).abs().max() > 1e-4
+    assert (stream.module(x, mask, t, state, text + 1.0) - base).abs().max() > 1e-4
+
+
+def test_world_model_text_cross_attention():
+    stream = _make("world_model", text_dim=16)
+    assert all(block.cross_attn is not None for block in stream.module.blocks)
+    _randomise(stream)
+    x, mask, t = _inputs("world_model")
+    text = torch.randn(3, 5, 16)
+    base = stream.module(x, mask, t, None, text)
+    assert (stream.module(x, mask, t, None, text * 2) - base).abs().max() > 1e-4
+    assert _make("world_model").module.blocks[0].cross_attn is None
+
+
+@pytest.mark.parametrize("prefix", list(STREAMS))
+def test_alone_a_stream_depends_on_its_own_tokens(prefix):
+    """A stream alone attends over its own tokens: changing one target token changes the others'
+    velocities (attention), and batch elements stay independent."""
+    stream = _make(prefix)
+    _randomise(stream)
+    x, mask, t = _inputs(prefix)
+    base = stream.module(x, mask, t)
+    x2 = x.clone()
+    if prefix == "world_model":
+        x2[0, :, -1] += 1.0  # last (target) latent frame of sample 0
+        other = base[0, :, 0] - stream.module(x2, mask, t)[0, :, 0]
+    else:
+        x2[0, -1] += 1.0  # last token of sample 0
+        other = base[0, 0] - stream.module(x2, mask, t)[0, 0]
+    assert other.abs().max() > 1e-5
+    torch.testing.assert_close(stream.module(x2, mask, t)[1:], base[1:])
+
+
+@pytest.mark.parametrize("prefix", list(STREAMS))
+def test_wrong_feature_size_is_named(prefix):
+    stream = _make(prefix)
+    x, mask, t = _inputs(prefix)
+    bad = x[..., :1] if prefix != "world_model" else x[:, :, :, :5]
+    with pytest.raises(ValueError, match=r"expected \d+ (latent channels|features per token)"):
+        stream.module(bad, mask, t)
+
+
+def test_wrong_config_type():
+    with pytest.raises(TypeError, match="StreamConfig"):
+        ActionExpert({"dim": 32})

@@ -1,0 +1,408 @@
+"""The pieces a recipe is built from, each made from a plain config object.
+
+Every ``make_<thing>(cfg)`` takes the recipe config — an OmegaConf ``DictConfig`` (what hydra
+passes to ``recipes/*/main.py``), a nested ``dict`` or a dataclass — and reads only the fields it
+needs, with the defaults below where a field is missing. So a recipe can be rebuilt, and any one
+piece replaced, in a notebook::
+
+    from hydra import compose, initialize_config_dir
+    with initialize_config_dir(config_dir="/abs/path/recipes/pusht", version_base="1.3"):
+        cfg = compose("config", overrides=["data.n_episodes=4"])
+    storage = make_dataset(cfg)
+    policy = make_policy(cfg, normalizers=make_normalizers(cfg, storage))
+
+Config fields read here (``recipes/pusht/config.yaml`` documents each one):
+
+==============  ==============================================================================
+``env``         ``name`` (``pusht`` | ``contact``), ``image_size``, ``max_steps``, ``obs_keys``
+                (PushT), ``cameras`` (contact)
+``data``        ``n_episodes``, ``first_seed``, ``path``, ``in_memory``, ``normalizers``
+``tokenizer``   a :func:`awp_rl.modules.tokenizers.make_tokenizer` config (``kind`` + its
+                arguments); ``train`` (its own training, see :mod:`awp_rl.training`) is ignored here
+``model``       ``preset``, ``sizes`` (per-stream :class:`~awp_rl.modules.config.StreamConfig`
+                overrides), ``horizons``, ``fusion``, ``num_steps``, ``with_world_model``,
+                ``with_force``, ``known_attends_known``
+``loss``        keyword arguments of :class:`~awp_rl.objectives.awp_loss.AWPLoss`
+``optim``       ``lr``, ``betas``, ``weight_decay``, ``eps``, ``decay_steps``, ``final_lr_fraction``
+``train``       ``batch_size`` (per process), ``steps``
+==============  ==============================================================================
+
+>>> cfg = {"env": {"name": "pusht", "image_size": 32}, "model": {"preset": "tiny"},
+...        "tokenizer": {"kind": "pixel_patch", "patch": 8}}
+>>> policy = make_policy(cfg)
+>>> policy.horizons.horizon, policy.keys.views
+(8, ('pixels',))
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+from functools import partial
+from pathlib import Path
+from typing import Any, Callable, Mapping
+
+import torch
+from omegaconf import DictConfig, OmegaConf
+
+from awp_rl.modules.config import Horizons, StreamConfig, preset
+
+__all__ = [
+    "TASKS", "as_config", "task_dims", "make_env", "make_env_factory", "make_expert", "make_dataset",
+    "make_normalizers", "make_sampler", "make_tokenizer", "make_policy", "make_loss", "make_optimizer",
+    "make_scheduler", "ConstantThenLinear", "config_to_json", "output_dir",
+]
+
+TASKS = ("pusht", "contact")
+
+# per task: data sizes, the camera keys the policy reads, and the default normalisers
+_TASK_INFO = {
+    "pusht": {"action_dim": 2, "state_dim": 2, "force_dim": None, "views": ("pixels",),
+              "normalizers": {"action": "minmax", "state": "minmax"}},
+    "contact": {"action_dim": 3, "state_dim": 3, "force_dim": 6, "views": ("pixels", "pixels_wrist"),
+                "normalizers": {"action": "minmax", "state": "minmax",
+                                "force": {"type": "quantile", "q_low": 0.01, "q_high": 0.99}}},
+}
+_CONTACT_CAMERA_KEYS = {"static": "pixels", "wrist": "pixels_wrist"}
+
+
+# ----------------------------------------------------------------------------------------- config
+def as_config(cfg: Any) -> DictConfig:
+    """Any plain config (``DictConfig``, ``dict``, dataclass instance) as a ``DictConfig``.
+
+    >>> as_config({"model": {"preset": "tiny"}}).model.preset
+    'tiny'
+    """
+    if isinstance(cfg, DictConfig):
+        return cfg
+    if cfg is None:
+        return OmegaConf.create({})
+    if dataclasses.is_dataclass(cfg) and not isinstance(cfg, type):
+        return OmegaConf.create(dataclasses.asdict(cfg))
+    if isinstance(cfg, Mapping):
+        return OmegaConf.create(dict(cfg))
+    raise TypeError(f"expected a config (DictConfig, dict or dataclass instance), got {type(cfg).__name__}")
+
+
+def _get(cfg: DictConfig, key: str, default: Any = None) -> Any:
+    value = OmegaConf.select(cfg, key, default=default)
+    return default if value is None else value
+
+
+def _plain(value: Any) -> Any:
+    """DictConfig / ListConfig -> dict / list (other values unchanged)."""
+    if isinstance(value, (DictConfig,)) or OmegaConf.is_list(value):
+        return OmegaConf.to_container(value, resolve=True)
+    return value
+
+
+def _task(cfg: DictConfig) -> str:
+    name = _get(cfg, "env.name", "pusht")
+    if name not in TASKS:
+        raise ValueError(f"env.name must be one of {TASKS}, got {name!r}")
+    return name
+
+
+def task_dims(cfg: Any) -> dict[str, Any]:
+    """Action / state / force sizes and camera keys of the config's task.
+
+    >>> task_dims({"env": {"name": "contact"}})["views"]
+    ('pixels', 'pixels_wrist')
+    """
+    cfg = as_config(cfg)
+    name = _task(cfg)
+    info = dict(_TASK_INFO[name])
+    if name == "contact":
+        cams = tuple(_get(cfg, "env.cameras", ("static", "wrist")))
+        unknown = [c for c in cams if c not in _CONTACT_CAMERA_KEYS]
+        if unknown or not cams:
+            raise ValueError(f"env.cameras must be a non-empty subset of {tuple(_CONTACT_CAMERA_KEYS)}, got {cams}")
+        info["views"] = tuple(_CONTACT_CAMERA_KEYS[c] for c in cams)
+    return info
+
+
+# --------------------------------------------------------------------------------------------- env
+def _env_kwargs(cfg: DictConfig) -> dict[str, Any]:
+    """JSON-serialisable keyword arguments of the task's env factory (saved with a dataset)."""
+    name = _task(cfg)
+    if name == "pusht":
+        return {"image_size": int(_get(cfg, "env.image_size", 96)),
+                "obs_keys": list(_get(cfg, "env.obs_keys", ["pixels", "state"])),
+                "max_steps": int(_get(cfg, "env.max_steps", 300))}
+    return {"image_size": int(_get(cfg, "env.image_size", 64)),
+            "cameras": list(_get(cfg, "env.cameras", ["static", "wrist"])),
+            "max_steps": int(_get(cfg, "env.max_steps", 200))}
+
+
+def _build_env(task: str, history: int = 1, seed: int | None = None, shift: Any = None, **kwargs):
+    if task == "pusht":
+        from awp_rl.envs.pusht import make_pusht_env
+
+        kwargs["obs_keys"] = tuple(kwargs.get("obs_keys", ("pixels", "state")))
+        return make_pusht_env(history=history, seed=seed, shift=shift, **kwargs)
+    from awp_rl.envs.contact import make_contact_env
+    from torchrl.envs import StepCounter, TransformedEnv
+
+    kwargs["cameras"] = tuple(kwargs.get("cameras", ("static", "wrist")))
+    env = make_contact_env(history=history, seed=seed, shift=shift, render=True, **kwargs)
+    # a step counter, as on PushT (experts and evaluation loops read "step_count")
+    return env.append_transform(StepCounter()) if isinstance(env, TransformedEnv) else TransformedEnv(env, StepCounter())
+
+
+def make_env(cfg: Any, *, history: int | None = None, seed: int | None = None, shift: Any = None):
+    """The task's TorchRL env.
+
+    Args:
+        cfg: the recipe config (``env.*``; ``model.horizons.history`` is the default ``history``).
+        history: frames per observation (1 for collecting demonstrations, ``T_c`` for a policy).
+        seed: seed of the first reset.
+        shift: PushT: a shift name (``"texture"``, ``"light"``, ``"color"``) or ``None``;
+            contact: a :class:`~awp_rl.envs.contact.ContactShift` or a dict of its fields.
+    """
+    cfg = as_config(cfg)
+    if history is None:
+        history = int(_get(cfg, "model.horizons.history", 2))
+    return _build_env(_task(cfg), history=history, seed=seed, shift=shift, **_env_kwargs(cfg))
+
+
+def make_env_factory(cfg: Any, *, history: int | None = None, shift: Any = None) -> Callable:
+    """``factory(seed=None)`` building :func:`make_env` (picklable, for parallel envs and evaluation)."""
+    cfg = as_config(cfg)
+    if history is None:
+        history = int(_get(cfg, "model.horizons.history", 2))
+    shift = _plain(shift)
+    return partial(_build_env, _task(cfg), history, shift=shift, **_env_kwargs(cfg))
+
+
+# ------------------------------------------------------------------------------------------ data
+class _PushTExpertFn:
+    """``(env, td) -> action`` of the scripted PushT expert; replans from scratch at every reset."""
+
+    def __init__(self, seed: int = 0):
+        from awp_rl.envs.pusht_expert import PushTExpert
+
+        self.expert = PushTExpert(seed=seed)
+
+    def __call__(self, env, td):
+        if int(td.get("step_count", torch.zeros(1)).reshape(-1)[0]) == 0:
+            self.expert.reset(env)
+        return torch.as_tensor(self.expert.act(env), dtype=torch.float32)
+
+
+def make_expert(cfg: Any):
+    """The task's scripted expert in the form :func:`~awp_rl.data.collect.collect_demonstrations` takes."""
+    cfg = as_config(cfg)
+    if _task(cfg) == "pusht":
+        return _PushTExpertFn(seed=int(_get(cfg, "data.expert_seed", 0)))
+    from awp_rl.envs.contact_expert import ContactExpert
+
+    return ContactExpert(**_plain(_get(cfg, "data.expert", {})))
+
+
+def _dataset_path(cfg: DictConfig) -> Path:
+    path = _get(cfg, "data.path", None)
+    if path is None:
+        path = Path(_get(cfg, "output_dir", "outputs")) / "demos"
+    return Path(path)
+
+
+def make_dataset(cfg: Any, *, progress: bool = True):
+    """Collect (or reopen) the expert demonstrations of ``cfg``: a step-level TorchRL storage.
+
+    ``data.n_episodes`` episodes from seeds ``data.first_seed, +1, ...`` (PushT: from
+    :data:`~awp_rl.envs.pusht_expert.DEMO_SEED_OFFSET`, disjoint from the evaluation seeds) are
+    written to ``data.path`` (default ``<output_dir>/demos``); an existing dataset of the same
+    request is reused, an interrupted collection resumes. ``data.in_memory`` reads it into RAM.
+    """
+    from awp_rl.data.collect import collect_demonstrations, load_demonstrations
+    from awp_rl.envs.pusht_expert import DEMO_SEED_OFFSET
+
+    cfg = as_config(cfg)
+    task = _task(cfg)
+    first_seed = int(_get(cfg, "data.first_seed", DEMO_SEED_OFFSET))
+    n = int(_get(cfg, "data.n_episodes", 40))
+    path = _dataset_path(cfg)
+    kwargs = _env_kwargs(cfg)
+    collect_demonstrations(partial(_build_env, task, 1), make_expert(cfg), n, path, seeds=first_seed,
+                           progress=progress, env_kwargs=kwargs, max_steps=kwargs["max_steps"], overwrite=True)
+    return load_demonstrations(path, in_memory=bool(_get(cfg, "data.in_memory", True)))
+
+
+def make_normalizers(cfg: Any, storage):
+    """Normalisers with statistics over every step of ``storage`` (``data.normalizers`` or the task's defaults)."""
+    from awp_rl.data.normalizers import Normalizers
+
+    cfg = as_config(cfg)
+    spec = _plain(_get(cfg, "data.normalizers", None)) or task_dims(cfg)["normalizers"]
+    return Normalizers.from_storage(storage, spec)
+
+
+def make_sampler(cfg: Any, storage, *, rank: int = 0, batch_size: int | None = None):
+    """Training windows over ``storage`` (``model.horizons``; ``train.batch_size`` per process).
+
+    The sampler of process ``rank`` is seeded with ``seed + rank``: each DDP replica sees other windows.
+    """
+    from awp_rl.data.windows import make_window_sampler
+
+    cfg = as_config(cfg)
+    h = _horizons(cfg)
+    batch_size = int(batch_size or _get(cfg, "train.batch_size", 32))
+    return make_window_sampler(storage, h.history, h.horizon, h.future_frames, h.frame_stride, batch_size,
+                               seed=int(_get(cfg, "seed", 0)) * 1000 + rank)
+
+
+
+# ----------------------------------------------------------------------------------------- model
+def make_tokenizer(cfg: Any):
+    """The image tokenizer E(.) of ``cfg.tokenizer`` (``kind`` + its arguments; ``train`` is skipped).
+
+    >>> make_tokenizer({"tokenizer": {"kind": "conv_autoencoder", "latent_channels": 4}}).latent_channels
+    4
+    """
+    from awp_rl.modules.tokenizers import make_tokenizer as _make
+
+    cfg = as_config(cfg)
+    tok = _plain(_get(cfg, "tokenizer", {"kind": "pixel_patch", "patch": 8}))
+    return _make({k: v for k, v in tok.items() if k != "train"})
+
+
+def _horizons(cfg: DictConfig) -> Horizons:
+    base = preset(str(_get(cfg, "model.preset", "tiny")), latent_channels=1).horizons
+    over = _plain(_get(cfg, "model.horizons", {})) or {}
+    unknown = set(over) - {f.name for f in dataclasses.fields(Horizons)}
+    if unknown:
+        raise ValueError(f"unknown model.horizons fields {sorted(unknown)}; expected those of Horizons")
+    return dataclasses.replace(base, **over)
+
+
+def _stream(config: StreamConfig | None, overrides: Mapping | None, name: str) -> StreamConfig | None:
+    if config is None or not overrides:
+        return config
+    known = {f.name for f in dataclasses.fields(StreamConfig)}
+    unknown = set(overrides) - known
+    if unknown:
+        raise ValueError(f"unknown model.sizes.{name} fields {sorted(unknown)}; expected a subset of {sorted(known)}")
+    return dataclasses.replace(config, **overrides)
+
+
+def make_policy(cfg: Any, *, tokenizer=None, normalizers=None):
+    """The :class:`~awp_rl.modules.AdaWorldPolicy` of ``cfg.model`` (streams of a named preset,
+    optionally resized by ``model.sizes.<stream>``).
+
+    Args:
+        cfg: the recipe config.
+        tokenizer: a (trained) tokenizer; default :func:`make_tokenizer`.
+        normalizers: from :func:`make_normalizers`; default none (identity).
+    """
+    from awp_rl.modules.action_expert import ActionExpert
+    from awp_rl.modules.force_predictor import ForcePredictor
+    from awp_rl.modules.policy import AdaWorldPolicy, AWPKeys
+    from awp_rl.modules.world_model import WorldModel
+
+    cfg = as_config(cfg)
+    dims = task_dims(cfg)
+    with_wm = bool(_get(cfg, "model.with_world_model", True))
+    with_force = bool(_get(cfg, "model.with_force", dims["force_dim"] is not None))
+    if with_force and dims["force_dim"] is None:
+        raise ValueError(f"model.with_force=true but task {_task(cfg)!r} has no force sensor")
+    if tokenizer is None and with_wm:
+        tokenizer = make_tokenizer(cfg)
+    name = str(_get(cfg, "model.preset", "tiny"))
+    sizes = preset(name, latent_channels=tokenizer.latent_channels if tokenizer is not None else 16,
+                   action_dim=dims["action_dim"], force_dim=dims["force_dim"] or 6, state_dim=dims["state_dim"])
+    over = _plain(_get(cfg, "model.sizes", {})) or {}
+    unknown = set(over) - {"world_model", "action_expert", "force_predictor"}
+    if unknown:
+        raise ValueError(f"unknown model.sizes entries {sorted(unknown)}; expected world_model, action_expert, force_predictor")
+    wm_cfg = _stream(sizes.world_model, over.get("world_model"), "world_model")
+    ae_cfg = _stream(sizes.action_expert, over.get("action_expert"), "action_expert")
+    fp_cfg = _stream(sizes.force_predictor, over.get("force_predictor"), "force_predictor")
+    torch.manual_seed(int(_get(cfg, "seed", 0)))  # the same initial weights in every process
+    return AdaWorldPolicy(
+        WorldModel(wm_cfg) if with_wm else None,
+        ActionExpert(ae_cfg),
+        ForcePredictor(fp_cfg) if with_force else None,
+        tokenizer=tokenizer if with_wm else None,
+        horizons=_horizons(cfg),
+        fusion=str(_get(cfg, "model.fusion", "mmsa")),
+        num_steps=int(_get(cfg, "model.num_steps", 10)),
+        normalizers=normalizers,
+        keys=AWPKeys(views=dims["views"]),
+        known_attends_known=bool(_get(cfg, "model.known_attends_known", False)),
+    )
+
+
+def make_loss(cfg: Any, policy):
+    """:class:`~awp_rl.objectives.awp_loss.AWPLoss` with the keyword arguments of ``cfg.loss``."""
+    from awp_rl.objectives.awp_loss import AWPLoss
+
+    cfg = as_config(cfg)
+    kwargs = _plain(_get(cfg, "loss", {})) or {}
+    return AWPLoss(policy, **kwargs)
+
+
+# ------------------------------------------------------------------------------------- optimiser
+def make_optimizer(cfg: Any, params) -> torch.optim.AdamW:
+    """AdamW over ``params`` (``optim.lr``, ``betas``, ``weight_decay``, ``eps``); paper: lr 1e-4."""
+    cfg = as_config(cfg)
+    params = [p for p in params if p.requires_grad]
+    if not params:
+        raise ValueError("make_optimizer: no trainable parameters")
+    return torch.optim.AdamW(params, lr=float(_get(cfg, "optim.lr", 1e-4)),
+                             betas=tuple(float(b) for b in _get(cfg, "optim.betas", (0.9, 0.999))),
+                             weight_decay=float(_get(cfg, "optim.weight_decay", 0.0)),
+                             eps=float(_get(cfg, "optim.eps", 1e-8)))
+
+
+@dataclasses.dataclass
+class ConstantThenLinear:
+    """The paper's schedule as an lr factor: 1 until ``total - decay_steps``, then linear to ``final``.
+
+    (AdaWorldPolicy §Implementation: constant lr, then a linear decay to 1 % of it once the loss
+    plateaus, over at most 20k steps.)
+
+    >>> f = ConstantThenLinear(total_steps=10, decay_steps=4, final=0.01)
+    >>> [round(f(s), 3) for s in (0, 6, 8, 10)]
+    [1.0, 1.0, 0.505, 0.01]
+    """
+
+    total_steps: int
+    decay_steps: int
+    final: float = 0.01
+
+    def __post_init__(self):
+        if self.total_steps < 1 or not 0 <= self.decay_steps <= self.total_steps:
+            raise ValueError(f"need total_steps >= 1 and 0 <= decay_steps <= total_steps, got "
+                             f"{self.total_steps}, {self.decay_steps}")
+        if not 0 < self.final <= 1:
+            raise ValueError(f"final lr fraction must be in (0, 1], got {self.final}")
+
+    def __call__(self, step: int) -> float:
+        start = self.total_steps - self.decay_steps
+        if step <= start or self.decay_steps == 0:
+            return 1.0
+        frac = min(1.0, (step - start) / self.decay_steps)
+        return 1.0 + (self.final - 1.0) * frac
+
+
+def make_scheduler(cfg: Any, optimizer, total_steps: int | None = None) -> torch.optim.lr_scheduler.LambdaLR:
+    """The paper's schedule: constant, then linear decay to ``optim.final_lr_fraction`` (1 %) over
+    the last ``optim.decay_steps`` steps (an int, or a fraction of the steps when < 1; paper: <= 20k)."""
+    cfg = as_config(cfg)
+    total = int(total_steps or _get(cfg, "train.steps", 1000))
+    decay = float(_get(cfg, "optim.decay_steps", 0.5))
+    decay_steps = int(round(decay * total)) if decay < 1 else int(min(decay, total))
+    schedule = ConstantThenLinear(total, decay_steps, float(_get(cfg, "optim.final_lr_fraction", 0.01)))
+    return torch.optim.lr_scheduler.LambdaLR(optimizer, schedule)
+
+
+def config_to_json(cfg: Any) -> str:
+    """The resolved config as JSON (saved beside results)."""
+    return json.dumps(OmegaConf.to_container(as_config(cfg), resolve=True), indent=1, default=str)
+
+
+def output_dir(cfg: Any) -> Path:
+    """``cfg.output_dir`` (default ``outputs``), created."""
+    path = Path(_get(as_config(cfg), "output_dir", "outputs"))
+    os.makedirs(path, exist_ok=True)
+    return path

@@ -1,0 +1,523 @@
+"""Offline training of AWP: an explicit loop over window batches (and the tokenizer's own training).
+
+One step of :class:`Trainer` (paper §Implementation, "offline training")::
+
+    batch = sampler.sample()                       # [B] windows: history, action chunk, futures
+    with autocast(bf16, optional):  loss = Σ AWPLoss(batch)["loss_*"]   # p_a L1 + (1 - p_a) L2
+    loss.backward();  clip_grad_norm_(grad_clip);  AdamW.step();  schedule.step()
+    ema.update_parameters(policy)                  # the EMA copy is the policy that is evaluated
+
+The schedule is the paper's: constant lr, then a linear decay to 1 % of it
+(:class:`~awp_rl.builders.ConstantThenLinear`). Checkpoints (:mod:`awp_rl.checkpoint`, written
+atomically) hold the EMA weights as the policy and, under ``extra["trainer"]``, everything a resumed
+run needs to continue exactly where it stopped: raw weights, optimiser, schedule, EMA, the step and
+the RNG states of every process. Under ``torchrun --nproc_per_node=N`` the loss module runs inside
+:class:`~torch.nn.parallel.DistributedDataParallel` (gloo on CPU, nccl on GPU): gradients are
+averaged, every replica keeps identical weights, and each process samples its own windows
+(``train.batch_size`` is per process). Only rank 0 logs and writes checkpoints.
+"""
+from __future__ import annotations
+
+import csv
+import math
+import os
+import time
+import warnings
+from contextlib import nullcontext
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Sequence
+
+import torch
+import torch.distributed as dist
+from torch import nn
+from torch.optim.swa_utils import AveragedModel
+from tqdm.auto import tqdm
+
+from awp_rl.checkpoint import atomic_torch_save, load_checkpoint, read_checkpoint, save_checkpoint
+
+__all__ = ["DistInfo", "init_distributed", "Trainer", "TrainSummary", "ema_with_warmup", "train_tokenizer",
+           "fit_tokenizer", "make_logger", "LAST_CHECKPOINT"]
+
+LAST_CHECKPOINT = "last.pt"
+
+
+# ------------------------------------------------------------------------------------ distributed
+@dataclass(frozen=True)
+class DistInfo:
+    """Where this process stands: ``rank`` of ``world_size`` (1 without torchrun), its device."""
+
+    rank: int = 0
+    world_size: int = 1
+    local_rank: int = 0
+    device: torch.device = torch.device("cpu")
+
+    @property
+    def is_main(self) -> bool:
+        return self.rank == 0
+
+
+def init_distributed(backend: str | None = None, device: str | None = None) -> DistInfo:
+    """Join the process group that ``torchrun`` describes in the environment (``WORLD_SIZE`` > 1).
+
+    Without torchrun (or with one process) nothing is initialised. The backend defaults to
+    ``nccl`` when CUDA is available and ``gloo`` otherwise; each process takes the GPU of its
+    ``LOCAL_RANK``.
+
+    >>> init_distributed().world_size  # a plain python process
+    1
+    """
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    local_rank = int(os.environ.get("LOCAL_RANK", "0"))
+    use_cuda = torch.cuda.is_available() and device != "cpu"
+    dev = torch.device(device) if device not in (None, "auto") else (
+        torch.device("cuda", local_rank) if use_cuda else torch.device("cpu"))
+    if world <= 1:
+        return DistInfo(device=dev)
+    if not dist.is_initialized():
+        if dev.type == "cuda":
+            torch.cuda.set_device(dev)
+        dist.init_process_group(backend or ("nccl" if dev.type == "cuda" else "gloo"))
+    return DistInfo(dist.get_rank(), dist.get_world_size(), local_rank, dev)
+
+
+# -------------------------------------------------------------------------------------------- EMA
+def ema_with_warmup(decay: float):
+    """A ``multi_avg_fn`` for :class:`~torch.optim.swa_utils.AveragedModel`: EMA whose decay ramps
+    up as ``min(decay, (1 + n) / (10 + n))`` (n = updates so far), so early weights fade quickly.
+
+    >>> import torch
+    >>> avg, cur = [torch.zeros(1)], [torch.ones(1)]
+    >>> ema_with_warmup(0.99)(avg, cur, torch.tensor(0)); round(avg[0].item(), 3)
+    0.9
+    """
+    if not 0.0 <= decay < 1.0:
+        raise ValueError(f"EMA decay must be in [0, 1), got {decay}")
+
+    def update(averaged: Sequence[torch.Tensor], current: Sequence[torch.Tensor], num_averaged) -> None:
+        n = float(num_averaged)
+        d = min(decay, (1.0 + n) / (10.0 + n))
+        torch._foreach_lerp_(list(averaged), list(current), 1.0 - d)
+
+    return update
+
+
+class _TotalLoss(nn.Module):
+    """The loss module's ``loss_*`` entries summed: what DDP wraps (its forward is the loss)."""
+
+    def __init__(self, loss_module: nn.Module):
+        super().__init__()
+        self.loss_module = loss_module
+
+    def forward(self, batch):
+        losses = self.loss_module(batch)
+        total = sum(v for k, v in losses.items() if k.startswith("loss_"))
+        return total, losses.detach()
+
+
+def _bf16_context(enabled: bool, device: torch.device):
+    if not enabled:
+        return nullcontext()
+    return torch.autocast(device.type, dtype=torch.bfloat16)
+
+
+class _QuietBF16:
+    """Silence torch's "Mismatch dtype between input and weight" notice under autocast: fp32
+    RMSNorm weights on bf16 activations fall back to the unfused kernel (correct, just slower)."""
+
+    def __init__(self, enabled: bool):
+        self.enabled = enabled
+        self._ctx = None
+
+    def __enter__(self):
+        if self.enabled:
+            self._ctx = warnings.catch_warnings()
+            self._ctx.__enter__()
+            warnings.filterwarnings("ignore", message="Mismatch dtype between input and weight")
+        return self
+
+    def __exit__(self, *exc):
+        if self._ctx is not None:
+            self._ctx.__exit__(*exc)
+            self._ctx = None
+        return False
+
+
+# ---------------------------------------------------------------------------------------- trainer
+@dataclass
+class TrainSummary:
+    """What :meth:`Trainer.train` returns: ``history`` holds ``(step, mean loss)`` per log interval."""
+
+    steps: int
+    start_step: int
+    seconds: float
+    samples_per_second: float
+    final_loss: float
+    history: list[tuple[int, float]] = field(default_factory=list)
+
+
+class Trainer:
+    """Offline trainer of an :class:`~awp_rl.modules.AdaWorldPolicy` with :class:`~awp_rl.objectives.AWPLoss`.
+
+    Args:
+        policy: the policy (its trainable parameters are those of ``optimizer``).
+        loss_module: the loss (e.g. from :func:`awp_rl.builders.make_loss`).
+        sampler: anything with ``sample() -> TensorDict`` of windows (:class:`~awp_rl.data.WindowSampler`).
+        optimizer: e.g. :func:`awp_rl.builders.make_optimizer`.
+
+    Keyword Args:
+        steps: total optimisation steps (a resumed run continues up to this).
+        scheduler: an lr scheduler stepped once per step (e.g. :func:`awp_rl.builders.make_scheduler`).
+        grad_clip: max global gradient norm (``None`` or 0: no clipping).
+        ema_decay: EMA decay (with warm-up, :func:`ema_with_warmup`); ``None`` disables the EMA.
+        bf16: run the forward pass under ``torch.autocast(dtype=bfloat16)`` (on CPUs with AMX,
+            faster for the larger presets; slower for ``tiny``, whose matmuls are too small).
+        log_every: log the mean loss, lr, grad norm and samples/s every this many steps.
+        checkpoint_every: write ``checkpoint_dir/last.pt`` every this many steps (0: only at the end).
+        checkpoint_dir: where checkpoints go (``None``: never written).
+        logger: a ``torchrl.record.loggers`` logger (or ``None``).
+        progress: show a tqdm bar (rank 0).
+        dist_info: from :func:`init_distributed`; DDP is used when ``world_size > 1``.
+        checkpoint_extra: saved in every checkpoint under ``extra`` (e.g. the recipe config).
+
+    Example:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from awp_rl.modules import AdaWorldPolicy, PixelPatchTokenizer
+        >>> from awp_rl.objectives.awp_loss import AWPLoss
+        >>> policy = AdaWorldPolicy.from_preset("tiny", tokenizer=PixelPatchTokenizer(8))
+        >>> batch = TensorDict({"pixels": torch.randint(0, 255, (4, 2, 3, 32, 32), dtype=torch.uint8),
+        ...                     ("next", "pixels"): torch.randint(0, 255, (4, 2, 3, 32, 32), dtype=torch.uint8),
+        ...                     "state": torch.randn(4, 2, 2), "action": torch.randn(4, 8, 2)}, batch_size=[4])
+        >>> class Fixed:
+        ...     def sample(self): return batch
+        >>> trainer = Trainer(policy, AWPLoss(policy), Fixed(),
+        ...                   torch.optim.AdamW([p for p in policy.parameters() if p.requires_grad], lr=1e-3),
+        ...                   steps=3, progress=False)
+        >>> trainer.train().steps
+        3
+    """
+
+    def __init__(self, policy, loss_module, sampler, optimizer, *, steps: int, scheduler=None,
+                 grad_clip: float | None = 1.0, ema_decay: float | None = 0.999, bf16: bool = False,
+                 log_every: int = 10, checkpoint_every: int = 0, checkpoint_dir: str | os.PathLike | None = None,
+                 logger=None, progress: bool = True, dist_info: DistInfo | None = None,
+                 checkpoint_extra: dict | None = None) -> None:
+        if int(steps) < 0:
+            raise ValueError(f"Trainer: steps must be >= 0, got {steps}")
+        if int(log_every) < 1:
+            raise ValueError(f"Trainer: log_every must be >= 1, got {log_every}")
+        if int(checkpoint_every) < 0:
+            raise ValueError(f"Trainer: checkpoint_every must be >= 0, got {checkpoint_every}")
+        self.policy = policy
+        self.loss_module = loss_module
+        self.sampler = sampler
+        self.optimizer = optimizer
+        self.scheduler = scheduler
+        self.steps = int(steps)
+        self.grad_clip = float(grad_clip) if grad_clip else None
+        self.bf16 = bool(bf16)
+        self.log_every = int(log_every)
+        self.checkpoint_every = int(checkpoint_every)
+        self.checkpoint_dir = Path(checkpoint_dir) if checkpoint_dir is not None else None
+        self.logger = logger
+        self.progress = progress
+        self.dist = dist_info or DistInfo()
+        self.checkpoint_extra = dict(checkpoint_extra or {})
+        self.step = 0
+        self.params = [p for g in optimizer.param_groups for p in g["params"]]
+        total = _TotalLoss(loss_module)
+        if self.dist.world_size > 1:
+            from torch.nn.parallel import DistributedDataParallel
+
+            ids = [self.dist.device.index] if self.dist.device.type == "cuda" else None
+            # find_unused_parameters: a batch that samples only one mode leaves some heads without
+            # gradient (always so for p_action = 1 with a world model)
+            self._total = DistributedDataParallel(total, device_ids=ids, find_unused_parameters=True)
+        else:
+            self._total = total
+        self.ema = None
+        if ema_decay is not None:
+            self.ema = AveragedModel(policy, multi_avg_fn=ema_with_warmup(float(ema_decay)))
+            self.ema.requires_grad_(False)
+
+    # -- the policy to evaluate ----------------------------------------------------------------
+    @property
+    def eval_policy(self):
+        """The EMA policy when there is one (what checkpoints hold as the policy), else the policy."""
+        return self.ema.module if self.ema is not None else self.policy
+
+    # -- one step ------------------------------------------------------------------------------
+    def _step(self, batch) -> tuple[float, float, Any]:
+        self.optimizer.zero_grad(set_to_none=True)
+        with _QuietBF16(self.bf16), _bf16_context(self.bf16, self.dist.device):
+            total, losses = self._total(batch)
+        with _QuietBF16(self.bf16):
+            total.backward()
+        grad_norm = float("nan")
+        if self.grad_clip is not None:
+            grad_norm = float(torch.nn.utils.clip_grad_norm_(self.params, self.grad_clip))
+        self.optimizer.step()
+        if self.scheduler is not None:
+            self.scheduler.step()
+        if self.ema is not None:
+            self.ema.update_parameters(self.policy)
+        self.step += 1
+        return float(total.detach()), grad_norm, losses
+
+    def train(self) -> TrainSummary:
+        """Run from the current step (0, or where :meth:`resume` left it) to ``steps``."""
+        start, t0 = self.step, time.perf_counter()
+        self.policy.train()
+        bar = tqdm(total=self.steps, initial=start, disable=not (self.progress and self.dist.is_main),
+                   desc="train", unit="step", dynamic_ncols=True)
+        history: list[tuple[int, float]] = []
+        window: list[float] = []
+        parts: dict[str, float] = {}
+        t_window, n_window = time.perf_counter(), 0
+        last_loss = float("nan")
+        samples_per_step = self._batch_size() * self.dist.world_size
+        with bar:
+            while self.step < self.steps:
+                batch = self.sampler.sample()
+                loss, grad_norm, losses = self._step(batch)
+                if not math.isfinite(loss):
+                    raise FloatingPointError(f"Trainer: the loss is {loss} at step {self.step}; "
+                                             "lower optim.lr or enable gradient clipping")
+                window.append(loss)
+                for k, v in losses.items():
+                    parts[k] = parts.get(k, 0.0) + float(v)
+                n_window += 1
+                last_loss = loss
+                bar.update(1)
+                if self.step % self.log_every == 0 or self.step == self.steps:
+                    dt = max(time.perf_counter() - t_window, 1e-9)
+                    mean = sum(window) / len(window)
+                    sps = n_window * samples_per_step / dt
+                    history.append((self.step, mean))
+                    bar.set_postfix(loss=f"{mean:.4f}", samples_s=f"{sps:.0f}")
+                    self._log({"train/loss": mean, "train/samples_per_s": sps, "train/grad_norm": grad_norm,
+                               "train/lr": self.optimizer.param_groups[0]["lr"],
+                               **{f"train/{k}": v / n_window for k, v in parts.items()}})
+                    window, parts, t_window, n_window = [], {}, time.perf_counter(), 0
+                if self.checkpoint_every and self.step % self.checkpoint_every == 0 and self.step < self.steps:
+                    self.save()
+        if self.checkpoint_dir is not None:
+            self.save()
+        seconds = time.perf_counter() - t0
+        done = self.step - start
+        return TrainSummary(steps=self.step, start_step=start, seconds=seconds,
+                            samples_per_second=done * samples_per_step / max(seconds, 1e-9),
+                            final_loss=last_loss, history=history)
+
+    def _batch_size(self) -> int:
+        return int(getattr(self.sampler, "batch_size", 1) or 1)
+
+    def _log(self, values: dict[str, float]) -> None:
+        if self.logger is None or not self.dist.is_main:
+            return
+        for name, value in values.items():
+            if value == value:  # skip NaN (no clipping -> no grad norm)
+                self.logger.log_scalar(name, float(value), step=self.step)
+
+    # -- checkpoints ---------------------------------------------------------------------------
+    def _rng_state(self) -> dict[str, torch.Tensor]:
+        state = {"torch": torch.get_rng_state()}
+        gen = getattr(self.sampler, "generator", None)
+        if isinstance(gen, torch.Generator):
+            state["sampler"] = gen.get_state()
+        loss_gen = getattr(self.loss_module, "generator", None)
+        if isinstance(loss_gen, torch.Generator):
+            state["loss"] = loss_gen.get_state()
+        return state
+
+    def _set_rng_state(self, state: dict[str, torch.Tensor]) -> None:
+        torch.set_rng_state(state["torch"])
+        gen = getattr(self.sampler, "generator", None)
+        if "sampler" in state and isinstance(gen, torch.Generator):
+            gen.set_state(state["sampler"])
+        loss_gen = getattr(self.loss_module, "generator", None)
+        if "loss" in state and isinstance(loss_gen, torch.Generator):
+            loss_gen.set_state(state["loss"])
+
+    def state_dict(self) -> dict[str, Any]:
+        """Everything a resumed run needs (weights-only loadable)."""
+        rng = self._rng_state()
+        if self.dist.world_size > 1:  # every rank's generators, so each replica continues its own stream
+            gathered: list = [None] * self.dist.world_size
+            dist.all_gather_object(gathered, rng)
+            rngs = gathered
+        else:
+            rngs = [rng]
+        return {
+            "step": self.step,
+            "model": self.policy.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "scheduler": self.scheduler.state_dict() if self.scheduler is not None else None,
+            "ema": self.ema.state_dict() if self.ema is not None else None,
+            "rng": rngs,
+            "world_size": self.dist.world_size,
+        }
+
+    def save(self, path: str | os.PathLike | None = None) -> Path | None:
+        """Write a checkpoint (rank 0; all ranks must call it under DDP). Default ``checkpoint_dir/last.pt``."""
+        state = self.state_dict()  # collective under DDP
+        if not self.dist.is_main:
+            return None
+        if path is None:
+            if self.checkpoint_dir is None:
+                raise ValueError("Trainer.save: no path given and no checkpoint_dir set")
+            path = self.checkpoint_dir / LAST_CHECKPOINT
+        extra = {**self.checkpoint_extra, "step": self.step, "trainer": state}
+        return save_checkpoint(path, self.eval_policy, extra=extra)
+
+    def resume(self, path: str | os.PathLike | None = None) -> bool:
+        """Continue from a checkpoint (default ``checkpoint_dir/last.pt``); ``False`` when there is none.
+
+        The policy configuration must match the checkpoint's (:func:`awp_rl.checkpoint.load_checkpoint`
+        refuses otherwise). The current scheduler keeps its own schedule (e.g. more ``steps``) and
+        takes the saved step count. CSV logs are cut back to the resumed step so the loss curve
+        continues without duplicated steps.
+        """
+        if path is None:
+            if self.checkpoint_dir is None:
+                return False
+            path = self.checkpoint_dir / LAST_CHECKPOINT
+        path = Path(path)
+        if not path.is_file():
+            return False
+        payload = read_checkpoint(path)
+        state = payload["extra"].get("trainer")
+        if state is None:
+            raise ValueError(f"{path} holds a policy but no trainer state (not written by Trainer.save)")
+        load_checkpoint(path, self.eval_policy)  # validates the configuration
+        self.policy.load_state_dict(state["model"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        if self.scheduler is not None and state["scheduler"] is not None:
+            sched = dict(state["scheduler"])
+            if "lr_lambdas" in sched:  # keep the current schedule's own parameters
+                sched["lr_lambdas"] = [None] * len(sched["lr_lambdas"])
+            self.scheduler.load_state_dict(sched)
+            # recompute the lr of the current schedule at the resumed step
+            lambdas = getattr(self.scheduler, "lr_lambdas", None)
+            if lambdas is not None:
+                for group, base, fn in zip(self.optimizer.param_groups, self.scheduler.base_lrs, lambdas):
+                    group["lr"] = base * fn(state["step"])
+                self.scheduler._last_lr = [g["lr"] for g in self.optimizer.param_groups]
+        if self.ema is not None and state["ema"] is not None:
+            self.ema.load_state_dict(state["ema"])
+        rngs = state["rng"]
+        rank = self.dist.rank
+        if len(rngs) == self.dist.world_size:
+            self._set_rng_state(rngs[rank])
+        else:  # resumed with another number of processes: fresh, distinct streams per rank
+            torch.manual_seed(hash((state["step"], rank)) % 2**31)
+        self.step = int(state["step"])
+        _truncate_csv_logs(self.logger, self.step)
+        return True
+
+
+def _truncate_csv_logs(logger, step: int) -> None:
+    """Drop CSV log rows after ``step`` (logged after the checkpoint a run resumes from)."""
+    from torchrl.record.loggers.csv import CSVLogger
+
+    if not isinstance(logger, CSVLogger):
+        return
+    folder = Path(logger.experiment.log_dir) / "scalars"
+    for file in folder.rglob("*.csv"):
+        rows = [r for r in csv.reader(file.read_text().splitlines()) if r]
+        kept = [r for r in rows if int(float(r[0])) <= step]
+        if len(kept) == len(rows):
+            continue
+        tmp = file.with_name(f".{file.name}.tmp")
+        tmp.write_text("".join(",".join(r) + "\n" for r in kept))
+        os.replace(tmp, file)
+
+
+# -------------------------------------------------------------------------------------- tokenizer
+def _frames(storage, keys: Sequence[str]) -> torch.Tensor:
+    from awp_rl.data.storage import storage_data
+
+    data = storage_data(storage)
+    present = [k for k in keys if k in data.keys()]
+    if not present:
+        raise KeyError(f"the storage has none of the pixel keys {list(keys)}")
+    return torch.cat([data.get(k) for k in present])  # [N * views, 3, H, W] uint8
+
+
+def train_tokenizer(tokenizer, storage, *, steps: int, batch_size: int = 64, lr: float = 1e-3,
+                    keys: Sequence[str] = ("pixels",), seed: int = 0, progress: bool = True,
+                    logger=None, calibration_frames: int = 512) -> list[float]:
+    """Train a trainable tokenizer (``tokenizer.loss``, e.g. the conv autoencoder) on the stored frames.
+
+    Random frames of every view, AdamW with a cosine-free constant lr; afterwards the latent
+    statistics are calibrated (``tokenizer.calibrate``) on ``calibration_frames`` frames. Returns
+    the loss per step. Deterministic given ``seed``.
+    """
+    if not getattr(tokenizer, "trainable", False):
+        raise ValueError(f"{type(tokenizer).__name__} is not trainable (it has no training loss)")
+    frames = _frames(storage, keys)
+    gen = torch.Generator().manual_seed(int(seed))
+    tokenizer.requires_grad_(True)
+    tokenizer.train()
+    opt = torch.optim.AdamW(tokenizer.parameters(), lr=lr)
+    losses = []
+    bar = tqdm(range(int(steps)), disable=not progress, desc="tokenizer", unit="step", dynamic_ncols=True)
+    for step in bar:
+        idx = torch.randint(frames.shape[0], (batch_size,), generator=gen)
+        loss = tokenizer.loss(frames[idx][:, None])  # [B, 1, 3, H, W]
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        opt.step()
+        losses.append(float(loss.detach()))
+        if step % 10 == 0:
+            bar.set_postfix(loss=f"{losses[-1]:.4f}")
+            if logger is not None:
+                logger.log_scalar("tokenizer/loss", losses[-1], step=step)
+    tokenizer.eval()
+    idx = torch.randint(frames.shape[0], (min(calibration_frames, frames.shape[0]),), generator=gen)
+    tokenizer.calibrate(frames[idx][:, None])
+    tokenizer.requires_grad_(False)
+    return losses
+
+
+def fit_tokenizer(tokenizer, storage, path: str | os.PathLike, *, steps: int, resume: bool = True,
+                  **kwargs) -> tuple[Any, dict]:
+    """Train ``tokenizer`` (if trainable) and save it to ``path`` atomically; with ``resume`` and
+    a saved tokenizer of the same configuration at ``path``, load that one instead.
+
+    Returns ``(tokenizer, info)``; ``info`` has ``trained`` / ``loaded`` and the final loss.
+    """
+    if not getattr(tokenizer, "trainable", False) or int(steps) == 0:
+        return tokenizer, {"trained": False, "loaded": False}
+    path = Path(path)
+    if resume and path.is_file():
+        saved = torch.load(path, map_location="cpu", weights_only=True)
+        if saved.get("config") == tokenizer.config() and saved.get("steps") == int(steps):
+            tokenizer.load_state_dict(saved["state_dict"])
+            tokenizer.requires_grad_(False)
+            return tokenizer, {"trained": False, "loaded": True, "final_loss": saved.get("final_loss")}
+    losses = train_tokenizer(tokenizer, storage, steps=int(steps), **kwargs)
+    atomic_torch_save({"config": tokenizer.config(), "steps": int(steps), "state_dict": tokenizer.state_dict(),
+                       "final_loss": losses[-1]}, path)
+    return tokenizer, {"trained": True, "loaded": False, "final_loss": losses[-1]}
+
+
+# ----------------------------------------------------------------------------------------- logger
+def make_logger(backend: str | None, log_dir: str | os.PathLike, name: str = "train"):
+    """A ``torchrl.record.loggers`` logger: ``"csv"`` (default), ``"tensorboard"``, ``"wandb"``, or
+    ``None`` / ``"none"``. A fixed ``name`` keeps one log per run, so a resumed run appends to it."""
+    if backend in (None, "", "none"):
+        return None
+    from torchrl.record.loggers import get_logger
+
+    needs = {"tensorboard": "tensorboard", "wandb": "wandb"}
+    if backend in needs:
+        import importlib.util
+
+        if importlib.util.find_spec(needs[backend]) is None:
+            raise ImportError(f"logger backend {backend!r} needs the package {needs[backend]!r}: "
+                              f"pip install {needs[backend]} (or use logger.backend=csv)")
+    if backend not in ("csv", "tensorboard", "wandb"):
+        raise ValueError(f"unknown logger backend {backend!r}; expected csv, tensorboard, wandb or none")
+    return get_logger(backend, logger_name=str(log_dir), experiment_name=name)

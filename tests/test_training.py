@@ -1,0 +1,241 @@
+"""The trainer (awp_rl/training.py) and the recipe builders (awp_rl/builders.py)."""
+from __future__ import annotations
+
+import csv
+
+import pytest
+import torch
+from omegaconf import OmegaConf
+from tensordict import TensorDict
+from torchrl.data import TensorStorage
+
+from awp_rl import builders as B
+from awp_rl.checkpoint import CheckpointError, load_checkpoint
+from awp_rl.modules.tokenizers import ConvAutoencoderTokenizer
+from awp_rl.training import Trainer, ema_with_warmup, fit_tokenizer, make_logger, train_tokenizer
+
+SIZE = 32
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """One intra-op thread: on a shared 2-core machine more threads only contend."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def _cfg(**over):
+    cfg = OmegaConf.create({
+        "seed": 0,
+        "env": {"name": "pusht", "image_size": SIZE},
+        "tokenizer": {"kind": "pixel_patch", "patch": 8},
+        "model": {"preset": "tiny", "horizons": {"history": 2, "horizon": 8, "future_frames": 2, "frame_stride": 4}},
+        "loss": {"p_action": 0.5},
+        "optim": {"lr": 1e-3, "decay_steps": 0.5},
+        "train": {"batch_size": 8, "steps": 6},
+    })
+    cfg.merge_with_dotlist([f"{k}={v}" for k, v in over.items()])
+    return cfg
+
+
+def _storage(n_episodes: int = 3, length: int = 20, seed: int = 0) -> TensorStorage:
+    """Step-level demos whose actions follow the state (a learnable map) and pixels encode the step."""
+    g = torch.Generator().manual_seed(seed)
+    n = n_episodes * length
+    state = torch.rand(n, 2, generator=g) * 512
+    pixels = (torch.arange(n) % 256).to(torch.uint8)[:, None, None, None].expand(n, 3, SIZE, SIZE).clone()
+    data = TensorDict({
+        "episode": torch.arange(n_episodes).repeat_interleave(length),
+        "pixels": pixels, "state": state, "action": 512 - state,
+        "next": TensorDict({"pixels": pixels.roll(-1, 0)}, [n]),
+    }, [n])
+    return TensorStorage(data)
+
+
+def _trainer(cfg, storage, tmp_path=None, logger=None, steps=None):
+    norms = B.make_normalizers(cfg, storage)
+    policy = B.make_policy(cfg, normalizers=norms)
+    loss = B.make_loss(cfg, policy)
+    opt = B.make_optimizer(cfg, policy.parameters())
+    torch.manual_seed(123)
+    return Trainer(policy, loss, B.make_sampler(cfg, storage), opt, steps=steps or int(cfg.train.steps),
+                   scheduler=B.make_scheduler(cfg, opt), ema_decay=0.9, log_every=1, progress=False,
+                   checkpoint_dir=None if tmp_path is None else tmp_path / "ckpt", logger=logger)
+
+
+# ------------------------------------------------------------------------------------- schedule
+def test_paper_schedule_constant_then_linear_to_one_percent():
+    cfg = _cfg(**{"train.steps": 10, "optim.decay_steps": 4, "optim.lr": 0.5})
+    opt = B.make_optimizer(cfg, [torch.nn.Parameter(torch.zeros(1))])
+    sched = B.make_scheduler(cfg, opt)
+    lrs = []
+    for _ in range(10):
+        lrs.append(opt.param_groups[0]["lr"])
+        opt.step()
+        sched.step()
+    lrs.append(opt.param_groups[0]["lr"])
+    assert lrs[:7] == [0.5] * 7  # constant up to total - decay_steps
+    assert lrs[7] < lrs[6] and all(a > b for a, b in zip(lrs[6:], lrs[7:]))
+    assert lrs[-1] == pytest.approx(0.005)  # 1 % of the initial lr
+
+
+def test_schedule_rejects_bad_values():
+    with pytest.raises(ValueError, match="decay_steps"):
+        B.ConstantThenLinear(total_steps=5, decay_steps=6)
+    with pytest.raises(ValueError, match="final"):
+        B.ConstantThenLinear(total_steps=5, decay_steps=2, final=0.0)
+
+
+def test_ema_warmup_then_decay():
+    avg, cur = [torch.zeros(1)], [torch.ones(1)]
+    fn = ema_with_warmup(0.5)
+    fn(avg, cur, torch.tensor(100))  # past the warm-up: plain decay 0.5
+    assert avg[0].item() == pytest.approx(0.5)
+    with pytest.raises(ValueError, match="decay"):
+        ema_with_warmup(1.0)
+
+
+# -------------------------------------------------------------------------------------- builders
+def test_builders_take_dicts_dataclasses_and_sizes():
+    from dataclasses import dataclass, field
+
+    @dataclass
+    class Model:
+        preset: str = "tiny"
+        sizes: dict = field(default_factory=lambda: {"action_expert": {"dim": 32}})
+
+    @dataclass
+    class Cfg:
+        model: Model = field(default_factory=Model)
+        tokenizer: dict = field(default_factory=lambda: {"kind": "pixel_patch", "patch": 8})
+
+    policy = B.make_policy(Cfg())
+    assert policy.net("action").cfg.dim == 32
+    assert policy.net("world_model").cfg.in_channels == 192
+    with pytest.raises(ValueError, match="model.sizes.action_expert"):
+        B.make_policy({"model": {"sizes": {"action_expert": {"width": 3}}}})
+    with pytest.raises(ValueError, match="env.name"):
+        B.make_policy({"env": {"name": "atari"}})
+    with pytest.raises(ValueError, match="no force sensor"):
+        B.make_policy({"model": {"with_force": True}})
+
+
+def test_contact_policy_has_force_and_two_views():
+    policy = B.make_policy({"env": {"name": "contact"}, "tokenizer": {"kind": "pixel_patch", "patch": 8}})
+    assert policy.has("force") and policy.keys.views == ("pixels", "pixels_wrist")
+    assert policy.net("action").cfg.in_channels == 3
+    assert not B.make_policy({"env": {"name": "contact"}, "model": {"with_force": False}}).has("force")
+
+
+def test_sampler_seeds_differ_per_rank():
+    storage = _storage()
+    a = B.make_sampler(_cfg(), storage, rank=0).sample()
+    b = B.make_sampler(_cfg(), storage, rank=1).sample()
+    a2 = B.make_sampler(_cfg(), storage, rank=0).sample()
+    assert torch.equal(a["state"], a2["state"]) and not torch.equal(a["state"], b["state"])
+    assert a["pixels"].shape == (8, 2, 3, SIZE, SIZE) and a["next", "pixels"].shape == (8, 2, 3, SIZE, SIZE)
+
+
+# --------------------------------------------------------------------------------------- trainer
+def test_trainer_lowers_the_loss_and_ema_is_what_is_saved(tmp_path):
+    cfg = _cfg(**{"train.steps": 40, "loss.p_action": 1.0})
+    trainer = _trainer(cfg, _storage(), tmp_path)
+    first = trainer.train().history
+    assert first[-1][0] == 40
+    start = sum(v for _, v in first[:5]) / 5
+    end = sum(v for _, v in first[-5:]) / 5
+    assert end < 0.8 * start, (start, end)
+    raw = trainer.policy.state_dict()
+    ema = trainer.eval_policy.state_dict()
+    key = next(k for k in raw if "action" in k and k.endswith("final_layer.linear.weight"))
+    assert not torch.equal(raw[key], ema[key])
+    loaded, payload = load_checkpoint(tmp_path / "ckpt" / "last.pt")
+    assert torch.equal(loaded.state_dict()[key], ema[key])
+    assert payload["extra"]["step"] == 40
+
+
+def test_resume_continues_exactly(tmp_path):
+    """3 steps + checkpoint + a fresh trainer resuming for 3 more == 6 uninterrupted steps."""
+    storage = _storage()
+    cfg = _cfg(**{"train.steps": 6})
+    straight = _trainer(cfg, storage)
+    straight_hist = straight.train().history
+
+    log_dir = tmp_path / "logs"
+    first = _trainer(cfg, storage, tmp_path, logger=make_logger("csv", log_dir), steps=3)
+    first.train()
+    # a run that went on past the checkpoint and was killed: its extra log rows must go
+    first.logger.log_scalar("train/loss", 99.0, step=4)
+    second = _trainer(cfg, storage, tmp_path, logger=make_logger("csv", log_dir))
+    assert second.resume() and second.step == 3
+    resumed_hist = second.train().history
+    assert [s for s, _ in resumed_hist] == [4, 5, 6]
+    assert [v for _, v in resumed_hist] == pytest.approx([v for s, v in straight_hist if s > 3], rel=1e-5)
+    for (k, a), b in zip(straight.policy.state_dict().items(), second.policy.state_dict().values()):
+        assert torch.allclose(a, b, atol=1e-6), k
+    rows = list(csv.reader((log_dir / "train" / "scalars" / "train" / "loss.csv").read_text().splitlines()))
+    assert [int(r[0]) for r in rows] == [1, 2, 3, 4, 5, 6]  # one curve, no duplicated step
+    assert 99.0 not in [float(r[1]) for r in rows]
+
+
+def test_resume_refuses_another_configuration(tmp_path):
+    storage = _storage()
+    _trainer(_cfg(**{"train.steps": 2}), storage, tmp_path).train()
+    other = _trainer(_cfg(**{"train.steps": 2, "model.num_steps": 3}), storage, tmp_path)
+    with pytest.raises(CheckpointError, match="num_steps"):
+        other.resume()
+    assert not _trainer(_cfg(), storage, tmp_path / "elsewhere").resume()
+
+
+def test_bf16_autocast_and_clipping_run():
+    cfg = _cfg(**{"train.steps": 2})
+    storage = _storage()
+    norms = B.make_normalizers(cfg, storage)
+    policy = B.make_policy(cfg, normalizers=norms)
+    opt = B.make_optimizer(cfg, policy.parameters())
+    trainer = Trainer(policy, B.make_loss(cfg, policy), B.make_sampler(cfg, storage), opt, steps=2, bf16=True,
+                      grad_clip=1e-3, ema_decay=None, progress=False)
+    before = [p.detach().clone() for p in trainer.params]
+    summary = trainer.train()
+    assert summary.final_loss == summary.final_loss  # finite, not NaN
+    # AdamW's step is ~lr per weight regardless of the clip; the clip bounds what feeds the moments
+    assert any(not torch.equal(a, b) for a, b in zip(before, trainer.params))
+    assert trainer.eval_policy is policy
+
+
+def test_trainer_rejects_bad_arguments():
+    policy = B.make_policy(_cfg())
+    opt = B.make_optimizer(_cfg(), policy.parameters())
+    with pytest.raises(ValueError, match="log_every"):
+        Trainer(policy, B.make_loss(_cfg(), policy), None, opt, steps=1, log_every=0)
+    with pytest.raises(ValueError, match="no trainable parameters"):
+        B.make_optimizer(_cfg(), [torch.nn.Parameter(torch.zeros(1), requires_grad=False)])
+    with pytest.raises(ValueError, match="logger backend"):
+        make_logger("neptune", "/tmp")
+
+
+# ------------------------------------------------------------------------------------- tokenizer
+def test_tokenizer_training_lowers_reconstruction_and_is_cached(tmp_path):
+    g = torch.Generator().manual_seed(0)
+    n = 64
+    # frames with a bright square at a random place: structure an autoencoder can learn
+    pixels = torch.zeros(n, 3, 16, 16, dtype=torch.uint8)
+    for i, (y, x) in enumerate(torch.randint(0, 12, (n, 2), generator=g).tolist()):
+        pixels[i, :, y:y + 4, x:x + 4] = 255
+    storage = TensorStorage(TensorDict({"pixels": pixels, "episode": torch.zeros(n, dtype=torch.long)}, [n]))
+    torch.manual_seed(0)
+    tok = ConvAutoencoderTokenizer(latent_channels=4, downsample=4, base_channels=8)
+    losses = train_tokenizer(tok, storage, steps=60, batch_size=16, lr=3e-3, progress=False)
+    assert sum(losses[-5:]) / 5 < 0.5 * sum(losses[:5]) / 5
+    assert not any(p.requires_grad for p in tok.parameters())
+    z = tok.encode(pixels[:32][:, None])
+    assert z.mean().abs() < 0.2 and (z.std() - 1).abs() < 0.3  # calibrated latents
+    path = tmp_path / "tok.pt"
+    tok2 = ConvAutoencoderTokenizer(latent_channels=4, downsample=4, base_channels=8)
+    tok2, info = fit_tokenizer(tok2, storage, path, steps=3, batch_size=4, progress=False)
+    assert info["trained"] and path.is_file()
+    tok3 = ConvAutoencoderTokenizer(latent_channels=4, downsample=4, base_channels=8)
+    tok3, info = fit_tokenizer(tok3, storage, path, steps=3, progress=False)
+    assert info["loaded"] and torch.equal(tok3.encoder[0][0].weight, tok2.encoder[0][0].weight)

@@ -1,14 +1,140 @@
-"""AdaOL: the chunk actor, the online hook (LoRA updates on mode-II loss), safety, a Trainer run."""
+"""AdaOL: the chunk actor, the online transition buffer, the LoRA hook (updates, safety, state), a Trainer run.
+
+Most tests run on :class:`SquareWorld`, a tiny seeded image world (a blob moved by velocity actions)
+whose ``domain`` changes the colours: a visual shift like PushT's, fast enough to train a tiny
+model on in seconds. The chunk actor is also rolled out on PushT.
+"""
+import copy
+import warnings
+
 import pytest
 import torch
+from tensordict import TensorDict
+from torchrl.data import Bounded, Categorical, Composite, Unbounded
+from torchrl.envs import CatFrames, Compose, EnvBase, InitTracker, StepCounter, TransformedEnv, UnsqueezeTransform
 
 from awp_rl.collectors import add_init_tracker, make_chunk_actor
+from awp_rl.collectors.adaol import COUNTERS, AdaOLHook, make_adaol_trainer
+from awp_rl.collectors.online import OnlineTransitionBuffer
 from awp_rl.modules import AdaWorldPolicy, PixelPatchTokenizer
+from awp_rl.modules.lora import lora_parameters
+from awp_rl.objectives import AWPLoss
+
+SIZE = 16
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """One intra-op thread: on a shared 2-core machine more threads only contend (tiny ops)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+class SquareWorld(EnvBase):
+    """A Gaussian blob at ``state`` in [0,1]², moved by ``0.08 * action`` (action in [-1,1]²).
+
+    ``domain`` "A" draws white on black, "B" blue on orange (the shift). ``pixels_mode`` turns the
+    camera into a garbage stream: "blank" (zeros), "noise" (uniform noise), "frozen" (the first
+    frame forever). Reward = 1 - distance to the centre; success within 0.05 of it.
+    """
+
+    COLOURS = {"A": ((0.0, 0.0, 0.0), (1.0, 1.0, 1.0)), "B": ((0.8, 0.3, 0.1), (0.1, 0.2, 0.9))}
+
+    def __init__(self, domain="A", pixels_mode="normal"):
+        super().__init__(batch_size=torch.Size([]))
+        self.domain, self.pixels_mode = domain, pixels_mode
+        self.observation_spec = Composite(
+            pixels=Bounded(0, 255, (3, SIZE, SIZE), dtype=torch.uint8), state=Unbounded((2,)),
+            is_success=Categorical(2, (1,), dtype=torch.bool))
+        self.action_spec = Bounded(-1.0, 1.0, (2,))
+        self.reward_spec = Unbounded((1,))
+        flag = Categorical(2, (1,), dtype=torch.bool)
+        self.done_spec = Composite(done=flag.clone(), terminated=flag.clone(), truncated=flag.clone())
+        self.rng = torch.Generator().manual_seed(0)
+        self.goal = torch.tensor([0.5, 0.5])
+        self._frozen = None
+
+    def _set_seed(self, seed):
+        self.rng.manual_seed(int(seed))
+
+    def _render(self):
+        if self.pixels_mode == "blank":
+            return torch.zeros(3, SIZE, SIZE, dtype=torch.uint8)
+        if self.pixels_mode == "noise":
+            return torch.randint(0, 256, (3, SIZE, SIZE), dtype=torch.uint8, generator=self.rng)
+        if self.pixels_mode == "frozen" and self._frozen is not None:
+            return self._frozen.clone()
+        bg, fg = (torch.tensor(c).view(3, 1, 1) for c in self.COLOURS[self.domain])
+        ys, xs = torch.meshgrid(torch.arange(SIZE) + 0.5, torch.arange(SIZE) + 0.5, indexing="ij")
+        c = self.pos * SIZE
+        blob = torch.exp(-((xs - c[0]) ** 2 + (ys - c[1]) ** 2) / (2 * 1.5 ** 2))
+        frame = ((bg * (1 - blob) + fg * blob) * 255).round().to(torch.uint8)
+        self._frozen = frame if self.pixels_mode == "frozen" else None
+        return frame
+
+    def _obs(self):
+        success = bool((self.pos - self.goal).norm() < 0.05)
+        return {"pixels": self._render(), "state": self.pos.clone(), "is_success": torch.tensor([success])}
+
+    def _reset(self, td=None, **kw):
+        self.pos = 0.15 + 0.7 * torch.rand(2, generator=self.rng)
+        self._frozen = None
+        false = torch.zeros(1, dtype=torch.bool)
+        return TensorDict({**self._obs(), "done": false, "terminated": false.clone(), "truncated": false.clone()}, [])
+
+    def _step(self, td):
+        self.pos = (self.pos + 0.08 * td["action"].clamp(-1, 1)).clamp(0.05, 0.95)
+        obs = self._obs()
+        done = obs["is_success"].clone()
+        return TensorDict({**obs, "reward": 1.0 - (self.pos - self.goal).norm().reshape(1), "done": done,
+                           "terminated": done.clone(), "truncated": torch.zeros(1, dtype=torch.bool)}, [])
+
+
+def make_square_env(domain="A", seed=0, history=2, max_steps=40, pixels_mode="normal"):
+    """SquareWorld with a frame history (pixels [T_c, 3, H, W], state [T_c, 2]), a step limit and InitTracker."""
+    transforms = []
+    for key, dim in (("pixels", -4), ("state", -2)):
+        transforms += [UnsqueezeTransform(dim, in_keys=[key]), CatFrames(N=history, dim=dim, in_keys=[key])]
+    env = TransformedEnv(SquareWorld(domain, pixels_mode), Compose(*transforms, StepCounter(max_steps), InitTracker()))
+    env.set_seed(seed)
+    return env
+
+
+class WanderActor(torch.nn.Module):
+    """A seeded smooth random walk of velocity actions (the data-collecting policy)."""
+
+    def __init__(self, seed=0):
+        super().__init__()
+        self.g = torch.Generator().manual_seed(seed)
+        self.a = torch.zeros(2)
+
+    def forward(self, td):
+        self.a = (0.8 * self.a + 0.6 * torch.randn(2, generator=self.g)).clamp(-1, 1)
+        td["action"] = self.a.clone()
+        return td
+
+
+def square_rollout(domain="A", seed=0, steps=40, pixels_mode="normal", max_steps=None):
+    """``steps`` steps of the wandering actor; episodes are truncated at ``max_steps`` (default ``steps``)."""
+    env = make_square_env(domain, seed=seed, max_steps=max_steps or steps, pixels_mode=pixels_mode)
+    return env.rollout(steps, WanderActor(seed), break_when_any_done=False)
 
 
 def _make_policy(seed=0, **kw):
     torch.manual_seed(seed)
     return AdaWorldPolicy.from_preset("tiny", tokenizer=PixelPatchTokenizer(8), num_steps=2, **kw)
+
+
+def _square_policy(seed=0):
+    """Tiny policy for 16x16 SquareWorld frames, weights perturbed off adaLN-Zero (all gates open)."""
+    torch.manual_seed(seed)
+    policy = AdaWorldPolicy.from_preset("tiny", tokenizer=PixelPatchTokenizer(4), num_steps=4)
+    with torch.no_grad():
+        for p in policy.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    return policy
 
 
 def _make_env(seed=0, max_steps=300, **kw):
@@ -56,3 +182,178 @@ class TestChunkActor:
         env = _make_env()
         n = len(env.transform)
         assert len(add_init_tracker(env).transform) == n
+
+
+class TestOnlineBuffer:
+    def _buffer(self, **kw):
+        return OnlineTransitionBuffer(history=2, horizon=8, future_frames=2, frame_stride=4, views=("pixels",),
+                                      state_key="state", **kw)
+
+    def test_windows_are_the_executed_transitions(self):
+        roll = square_rollout(seed=3, steps=30, max_steps=40)
+        assert not roll["next", "done"].any()
+        windows = self._buffer(sample_every=5).extend(roll)
+        # centres 0, 5, ..., 20 have their 8 following steps (the episode has not ended: 20 + 8 <= 30)
+        assert len(windows) == 5
+        for w, t in zip(windows, range(0, 30, 5)):
+            # the history equals the env's own frame history (CatFrames pads the start by repetition)
+            assert torch.equal(w["pixels"][0], roll["pixels"][t]) and torch.equal(w["state"][0], roll["state"][t])
+            assert torch.equal(w["action"][0], roll["action"][t:t + 8])
+            # o_{t+4}, o_{t+8}: the newest frame of ("next", pixels) at t+3, t+7
+            assert torch.equal(w["next", "pixels"][0], roll["next", "pixels"][[t + 3, t + 7], -1])
+            assert not w["action_is_pad"].any()
+
+    def test_split_batches_capacity_wrap_and_episode_ends(self):
+        rolls = [square_rollout(seed=s, steps=21) for s in (4, 5, 7)]
+        whole = torch.cat(rolls)
+        assert whole["next", "done"].nonzero()[:, 0].tolist() == [20, 41, 62]  # truncations only
+        one = self._buffer(sample_every=4, capacity=512).extend(whole)
+        buf = self._buffer(sample_every=4, capacity=32)  # wraps around twice
+        split = []
+        for i in range(0, 63, 5):
+            split += buf.extend(whole[i:i + 5])
+        assert buf.dropped == 0 and buf.pending == 0 and len(buf) == 32
+        # every episode of 21 steps ends with a truncation: all its points 0, 4, ..., 20 become windows
+        assert len(one) == len(split) == 3 * 6
+        for a, b in zip(one, split):
+            assert (a == b).all()
+        last = one[5]  # centre 20 of the first episode: 7 of its 8 actions are padding
+        assert last["action_is_pad"][0].tolist() == [False] + [True] * 7
+        assert torch.equal(last["action"][0], rolls[0]["action"][[20] * 8])
+
+    def test_sample_points_follow_the_chunk_actor(self):
+        policy = _square_policy()
+        env = make_square_env(seed=1, max_steps=40)
+        roll = env.rollout(20, make_chunk_actor(policy, n_action_steps=6), break_when_any_done=False)
+        buf = OnlineTransitionBuffer.for_policy(policy)
+        windows = buf.extend(roll)
+        # plans at steps 0, 6, 12, 18; windows of 8 steps are complete for 0, 6, 12
+        assert len(windows) == 3 and buf.pending == 1
+        assert [int(w["episode"]) for w in windows] == [0, 0, 0]
+        torch.testing.assert_close(windows[1]["action"][0], roll["action"][6:14], rtol=0, atol=0)
+
+    def test_rejects_batched_input(self):
+        with pytest.raises(ValueError, match="batch_size"):
+            self._buffer().extend(torch.stack([square_rollout(steps=4)] * 2))
+        with pytest.raises(ValueError, match="capacity"):
+            self._buffer(capacity=8)
+
+
+def _probe(n=4, seed=50, domain="A"):
+    """Windows (history, executed actions, futures) to evaluate a policy on."""
+    buf = OnlineTransitionBuffer(history=2, horizon=8, future_frames=2, frame_stride=4, capacity=512, sample_every=8)
+    windows = []
+    for s in range(seed, seed + n):
+        windows += buf.extend(square_rollout(domain, seed=s, steps=24))
+    return torch.cat(windows)
+
+
+def _outputs(policy, td):
+    """Velocities of both modes at a fixed flow time: a deterministic function of the weights."""
+    p = policy.prepare(td, future=True, action=True)
+    t = torch.full((p.batch,), 0.6)
+    with torch.no_grad():
+        out = {f"act/{k}": v for k, v in policy.velocity(policy.flow(p, "act"), t, p.state, p.text).items()}
+        out.update({f"imagine/{k}": v for k, v in policy.velocity(policy.flow(p, "imagine"), t, p.state, p.text).items()})
+    return out
+
+
+def _stream(domain="B", seeds=(200, 201), steps=32, pixels_mode="normal"):
+    return [square_rollout(domain, seed=s, steps=steps, pixels_mode=pixels_mode) for s in seeds]
+
+
+def _hook(policy, **kw):
+    kw = {"lr": 1e-3, "lora": {"rank": 4, "layers": 2}, "buffer": {"sample_every": 8}, **kw}
+    return AdaOLHook(policy, **kw)
+
+
+class TestAdaOLHook:
+    def test_only_lora_changes_and_reset_restores_exactly(self):
+        policy, probe = _square_policy(), _probe(2)
+        base_before = {k: v.clone() for k, v in policy.state_dict().items()}
+        out_before = _outputs(policy, probe)
+        hook = _hook(policy)
+        lora_before = [p.detach().clone() for p in lora_parameters(policy)]
+        for roll in _stream():
+            stats = hook.observe(roll)
+        assert stats["updates"] == 2 * stats["samples"] > 0
+        # every base weight is bit-identical; the adapters moved
+        base_after = policy.state_dict()
+        base_keys = [k for k in base_after if ".lora_" not in k]
+        assert {k.replace(".base_layer", "") for k in base_keys} == set(base_before)
+        assert all(torch.equal(base_after[k], base_before[k.replace(".base_layer", "")]) for k in base_keys)
+        assert any(not torch.equal(p, p0) for p, p0 in zip(lora_parameters(policy), lora_before))
+        assert not torch.equal(_outputs(policy, probe)["imagine/world_model"], out_before["imagine/world_model"])
+        hook.reset()
+        assert all(torch.equal(p, p0) for p, p0 in zip(lora_parameters(policy), lora_before))
+        after = _outputs(policy, probe)
+        assert all(torch.equal(after[k], out_before[k]) for k in out_before)
+        assert hook.counters == dict.fromkeys(COUNTERS, 0) and len(hook.buffer) == 0 and not hook.frozen
+
+    def test_freeze_measures_without_updating(self):
+        policy = _square_policy()
+        hook = _hook(policy)
+        hook.freeze()
+        lora_before = [p.detach().clone() for p in lora_parameters(policy)]
+        stats = hook.observe(_stream(seeds=(7,))[0])
+        assert stats["samples"] == 4 and stats["updates"] == 0 and stats["measurements"] == 4
+        assert stats["discrepancy"] > 0 and all(r["frozen"] for r in hook.history)
+        assert all(torch.equal(p, p0) for p, p0 in zip(lora_parameters(policy), lora_before))
+        hook.unfreeze()
+        assert hook.observe(_stream(seeds=(8,))[0])["updates"] == 8
+
+    def test_state_dict_round_trip(self):
+        policy = _square_policy()
+        twin = copy.deepcopy(policy)
+        hook = _hook(policy, log_interval=0)
+        hook.observe(_stream(seeds=(9,))[0])
+        other = _hook(twin, log_interval=0)
+        other.load_state_dict(copy.deepcopy(hook.state_dict()))
+        assert other.counters == hook.counters
+        assert all(torch.equal(a, b) for a, b in zip(lora_parameters(policy), lora_parameters(twin)))
+        # optimiser moments, generator and outlier history came along: the next update is identical
+        window = _probe(1)[:1]
+        hook.update(window)
+        other.update(window)
+        assert all(torch.equal(a, b) for a, b in zip(lora_parameters(policy), lora_parameters(twin)))
+
+    def test_skips_non_finite_and_outlier_losses(self):
+        policy = _square_policy()
+        hook = _hook(policy, outlier_warmup=4)
+        window = _probe(1)[:1]
+        for _ in range(6):
+            hook.update(window)
+        assert hook.counters["updates"] == 6
+        before = [p.detach().clone() for p in lora_parameters(policy)]
+        bad = window.clone()
+        bad["state"] = torch.full_like(bad["state"], float("nan"))
+        hook.update(bad)
+        huge = window.clone()
+        huge["state"] = huge["state"] * 1e4  # conditioning far off: a loss far above the recent ones
+        hook.update(huge)
+        assert hook.counters["skipped_nonfinite"] == 1 and hook.counters["skipped_outlier"] == 1
+        assert all(torch.equal(p, p0) for p, p0 in zip(lora_parameters(policy), before))
+
+    def test_adapter_norm_bound_and_stochastic_restore(self):
+        from awp_rl.modules.lora import ADAPTER_NAME, lora_spec
+
+        policy = _square_policy()
+        hook = _hook(policy, lr=0.05, max_relative_norm=0.02, max_grad_norm=None, outlier_k=1e9)
+        for roll in _stream():
+            hook.observe(roll)
+        assert hook.counters["clamped"] > 0
+        for name in lora_spec(policy).modules:
+            m = policy.get_submodule(name)
+            delta = m.scaling[ADAPTER_NAME] * m.lora_B[ADAPTER_NAME].weight @ m.lora_A[ADAPTER_NAME].weight
+            assert float(delta.detach().norm()) <= 0.02 * float(m.get_base_layer().weight.norm()) * (1 + 1e-4)
+        restoring = _hook(_square_policy(), restore_prob=1.0)
+        pretrained = [p.detach().clone() for p in restoring.params]
+        stats = restoring.observe(_stream(seeds=(11,))[0])
+        assert stats["restores"] == stats["updates"] > 0
+        assert all(torch.equal(p, p0) for p, p0 in zip(restoring.params, pretrained))
+
+    def test_rejects_bad_settings(self):
+        with pytest.raises(ValueError, match="lr"):
+            AdaOLHook(_square_policy(), lr=0.0)
+        with pytest.raises(ValueError, match="restore_prob"):
+            AdaOLHook(_square_policy(), restore_prob=2.0)

@@ -1,0 +1,408 @@
+"""AdaOL: test-time online adaptation of the LoRA adapters on real transitions (paper §Closed-loop Online
+Adaptive Learning, REFERENCE.md §1).
+
+After a chunk is executed, its real transition (o, a, o′) (from :class:`OnlineTransitionBuffer`)
+drives ``updates_per_sample`` gradient steps (batch 1, constant lr) on the LoRA parameters with the
+mode-II loss (future latents + future force: ``AWPLoss(policy, p_action=0)``). Before adapting on it,
+the hook measures the imagined-vs-real discrepancy ``mean((E(o′) − E(ô′))²)`` in tokenizer latent
+space, ô′ being mode-II sampling on the same (o, a): the signal the paper plots.
+
+Safe adaptation (online learning must not wreck a working policy): an update is skipped when its
+loss is non-finite or an outlier (above ``median + outlier_k · 1.4826 · MAD`` of the recent losses),
+when the gradient is non-finite, or reverted when a parameter became non-finite; gradients are
+clipped; each adapter's contribution ``‖s·B·A‖_F`` is bounded by ``max_relative_norm · ‖W‖_F`` of the
+weight it adapts; an optional stochastic restore (CoTTA) resets each adapter element to its
+pre-trained value with probability ``restore_prob`` after every update. Every skip, clamp and
+restore is counted and logged.
+
+In a torchrl :class:`~torchrl.trainers.Trainer` (stages per collected batch)::
+
+    batch_process        hook.ingest        -> steps into the online buffer, ready windows queued
+    process_optim_batch  hook.next_sample   -> the next window (discrepancy measured first), each
+                                               given updates_per_sample times; then StopIteration
+    step                 hook.stepper       -> an OptimizationStepper: one safe update on the LoRA params
+    post_steps_log       hook.log_batch     -> counters and the batch's mean discrepancy to the logger
+
+Build the trainer with :func:`make_adaol_trainer` (``optimization_stepper=hook.stepper``,
+``optim_steps_per_batch=None``). Without a trainer, :meth:`AdaOLHook.observe` does the same on a batch.
+"""
+from __future__ import annotations
+
+import math
+import warnings
+from collections import deque
+from typing import Any
+
+import torch
+from tensordict import TensorDict, TensorDictBase
+
+with warnings.catch_warnings():
+    # importing torchrl.trainers imports torchrl.collectors, which defines its own deprecated
+    # WeightUpdaterBase subclasses at import time (torchrl 0.14): not a use of a deprecated API here
+    warnings.filterwarnings("ignore", message="Creating .* which inherits from WeightUpdaterBase",
+                            category=DeprecationWarning)
+    from torchrl.trainers import OptimizationStepper, Trainer, TrainerHookBase
+
+from awp_rl.collectors.online import OnlineTransitionBuffer
+from awp_rl.modules.lora import add_lora, has_lora, lora_parameters, lora_spec
+from awp_rl.modules.policy import AdaWorldPolicy
+from awp_rl.objectives.awp_loss import AWPLoss
+
+__all__ = ["AdaOLHook", "AdaOLStepper", "make_adaol_trainer", "COUNTERS"]
+
+COUNTERS = ("samples", "updates", "skipped_nonfinite", "skipped_outlier", "skipped_grad", "reverted", "clamped",
+            "restores", "measurements")
+"""Counters of :class:`AdaOLHook` (``hook.counters``): transitions seen, updates applied, updates
+skipped (non-finite loss / outlier loss / non-finite gradient), reverted (non-finite parameters),
+adapter clamps by the norm bound, stochastic restores, discrepancy measurements."""
+
+
+class AdaOLStepper(OptimizationStepper):
+    """The :class:`~torchrl.trainers.OptimizationStepper` of an :class:`AdaOLHook`: one safe update per call."""
+
+    def __init__(self, hook: "AdaOLHook") -> None:
+        self.hook = hook
+
+    def step(self, trainer: Trainer, sub_batch: TensorDictBase) -> TensorDictBase:
+        return self.hook.update(sub_batch)
+
+
+class AdaOLHook(TrainerHookBase):
+    """Online LoRA adaptation of an :class:`~awp_rl.modules.AdaWorldPolicy` on the transitions it executes.
+
+    Args:
+        policy: the policy (adapters are added with ``lora`` if it has none; the base stays frozen).
+
+    Keyword Args:
+        lr: constant learning rate (paper: 5e-7 at 2B scale; a tiny test model needs ~1e-3).
+        updates_per_sample: gradient steps per transition (paper: 2).
+        log_interval: measure the discrepancy every this many transitions (0 = never).
+        discrepancy_steps: Euler steps of the mode-II sampling for ô′ (``None``: the policy's).
+        lora: keyword arguments of :func:`~awp_rl.modules.lora.add_lora` (rank, layers, targets, ...).
+        buffer: keyword arguments of :meth:`OnlineTransitionBuffer.for_policy` (capacity, sample_every, ...).
+        optimizer: ``"adam"`` (default) or ``"sgd"``; betas etc. through ``optimizer_kwargs``.
+        max_grad_norm: gradient clipping (``None``: off).
+        outlier_k, outlier_window, outlier_warmup: the outlier rule on the recent finite losses.
+        max_relative_norm: bound of ``‖s·B·A‖_F / ‖W‖_F`` per adapted weight (``None``: off).
+        restore_prob: stochastic restore probability per element and update (0: off).
+        loss_kwargs: extra keyword arguments of :class:`~awp_rl.objectives.AWPLoss` (weights, time sampling).
+        seed: seeds the hook's generator (loss noise, imagination noise, restores).
+        logger: optional torchrl :class:`~torchrl.record.loggers.Logger` for :meth:`observe` (a Trainer
+            logs through its own logger).
+
+    Example:
+        >>> import torch
+        >>> from tensordict import TensorDict
+        >>> from awp_rl.modules import AdaWorldPolicy, PixelPatchTokenizer
+        >>> policy = AdaWorldPolicy.from_preset("tiny", tokenizer=PixelPatchTokenizer(8), num_steps=2)
+        >>> hook = AdaOLHook(policy, lr=1e-3, lora={"rank": 4, "layers": 1}, buffer={"sample_every": 8})
+        >>> n = 16
+        >>> steps = TensorDict({"pixels": torch.randint(0, 255, (n, 2, 3, 32, 32), dtype=torch.uint8),
+        ...                     "state": torch.randn(n, 2, 2), "action": torch.randn(n, 2),
+        ...                     "next": {"pixels": torch.randint(0, 255, (n, 2, 3, 32, 32), dtype=torch.uint8),
+        ...                              "done": torch.zeros(n, 1, dtype=torch.bool)}}, batch_size=[n])
+        >>> stats = hook.observe(steps)  # centres 0 and 8 have their T_a = 8 steps: 2 transitions
+        >>> stats["samples"], stats["updates"], stats["measurements"]
+        (2, 4, 2)
+    """
+
+    def __init__(self, policy: AdaWorldPolicy, *, lr: float = 5e-7, updates_per_sample: int = 2, log_interval: int = 1,
+                 discrepancy_steps: int | None = None, lora: dict | None = None, buffer: dict | None = None,
+                 optimizer: str = "adam", optimizer_kwargs: dict | None = None, max_grad_norm: float | None = 1.0,
+                 outlier_k: float = 6.0, outlier_window: int = 64, outlier_warmup: int = 8,
+                 max_relative_norm: float | None = 0.1, restore_prob: float = 0.0, loss_kwargs: dict | None = None,
+                 seed: int = 0, logger=None) -> None:
+        if not isinstance(policy, AdaWorldPolicy):
+            raise TypeError(f"AdaOLHook: expected an AdaWorldPolicy, got {type(policy).__name__}")
+        if not (policy.has("world_model") or policy.has("force")):
+            raise ValueError("AdaOLHook: the mode-II loss needs a world model or a force predictor")
+        checks = [("lr", lr > 0), ("updates_per_sample", int(updates_per_sample) == updates_per_sample >= 0),
+                  ("log_interval", int(log_interval) == log_interval >= 0), ("outlier_k", outlier_k > 0),
+                  ("outlier_window", int(outlier_window) == outlier_window >= 2),
+                  ("outlier_warmup", int(outlier_warmup) == outlier_warmup >= 1),
+                  ("restore_prob", 0.0 <= restore_prob <= 1.0),
+                  ("max_relative_norm", max_relative_norm is None or max_relative_norm > 0),
+                  ("max_grad_norm", max_grad_norm is None or max_grad_norm > 0),
+                  ("optimizer", optimizer in ("adam", "sgd"))]
+        for name, ok in checks:
+            if not ok:
+                raise ValueError(f"AdaOLHook: invalid {name}={locals()[name]!r}")
+        self.policy = policy
+        if not has_lora(policy):
+            add_lora(policy, **(lora or {}))
+        elif lora:
+            raise ValueError("AdaOLHook: the policy already carries LoRA adapters; do not pass lora=")
+        self.lr = float(lr)
+        self.updates_per_sample = int(updates_per_sample)
+        self.log_interval = int(log_interval)
+        self.discrepancy_steps = discrepancy_steps
+        self.max_grad_norm = max_grad_norm
+        self.outlier_k, self.outlier_warmup = float(outlier_k), int(outlier_warmup)
+        self.outlier_window = int(outlier_window)
+        self.max_relative_norm = max_relative_norm
+        self.restore_prob = float(restore_prob)
+        self.logger = logger
+        self.seed = int(seed)
+        self.generator = torch.Generator().manual_seed(self.seed)
+        self.loss = AWPLoss(policy, p_action=0.0, generator=self.generator, **(loss_kwargs or {}))
+        self.buffer = OnlineTransitionBuffer.for_policy(policy, **(buffer or {}))
+        self.params = lora_parameters(policy)
+        self._optimizer_name, self._optimizer_kwargs = optimizer, dict(optimizer_kwargs or {})
+        self.optimizer = self._make_optimizer()
+        self._pretrained = [p.detach().clone() for p in self.params]
+        self._bounds = self._adapter_bounds()
+        self.stepper = AdaOLStepper(self)
+        self.frozen = False
+        self._reset_state()
+
+    # -- set-up ---------------------------------------------------------------------------------
+    def _make_optimizer(self) -> torch.optim.Optimizer:
+        if self._optimizer_name == "sgd":
+            return torch.optim.SGD(self.params, lr=self.lr, **self._optimizer_kwargs)
+        return torch.optim.Adam(self.params, lr=self.lr, **self._optimizer_kwargs)
+
+    def _adapter_bounds(self) -> list[tuple[torch.Tensor, torch.Tensor, float, float]]:
+        """(A, B, scaling, bound on ‖s·B·A‖_F) of every LoRA module."""
+        from awp_rl.modules.lora import ADAPTER_NAME
+
+        out = []
+        if self.max_relative_norm is None:
+            return out
+        for name in lora_spec(self.policy).modules:
+            m = self.policy.get_submodule(name)
+            a, b = m.lora_A[ADAPTER_NAME].weight, m.lora_B[ADAPTER_NAME].weight
+            w_norm = float(m.get_base_layer().weight.detach().float().norm())
+            out.append((a, b, float(m.scaling[ADAPTER_NAME]), self.max_relative_norm * w_norm))
+        return out
+
+    def _reset_state(self) -> None:
+        self.counters = {name: 0 for name in COUNTERS}
+        self._losses: deque[float] = deque(maxlen=self.outlier_window)
+        self._queue: deque[list] = deque()  # [window, updates left, measured]
+        self.history: list[dict[str, Any]] = []  # one record per transition
+        self._batch_records: list[dict[str, Any]] = []
+
+    # -- phases -----------------------------------------------------------------------------------
+    def freeze(self) -> None:
+        """Stop updating (the frozen phase); transitions are still recorded and measured."""
+        self.frozen = True
+
+    def unfreeze(self) -> None:
+        self.frozen = False
+
+    def reset(self) -> None:
+        """Back to the pre-trained adapters (bit for bit), a fresh optimiser, empty buffer and counters, unfrozen."""
+        with torch.no_grad():
+            for p, p0 in zip(self.params, self._pretrained):
+                p.copy_(p0)
+                p.grad = None
+        self.optimizer = self._make_optimizer()
+        self.buffer.clear()
+        self.generator.manual_seed(self.seed)
+        self.frozen = False
+        self._reset_state()
+
+    # -- data in ------------------------------------------------------------------------------
+    def ingest(self, batch: TensorDictBase) -> TensorDictBase:
+        """``batch_process`` stage: store the steps, queue the transitions that became ready."""
+        for window in self.buffer.extend(batch):
+            self.counters["samples"] += 1
+            self._queue.append([window, 0 if self.frozen else self.updates_per_sample, False])
+        return batch
+
+    def next_sample(self, batch: TensorDictBase | None = None) -> TensorDictBase | None:
+        """``process_optim_batch`` stage: the next transition to update on (None: nothing left)."""
+        while self._queue:
+            item = self._queue[0]
+            if not item[2]:
+                item[2] = True
+                self._record_sample(item[0])
+            if item[1] > 0 and not self.frozen:
+                item[1] -= 1
+                return item[0]
+            self._queue.popleft()
+        return None
+
+    def _record_sample(self, window: TensorDictBase) -> None:
+        n = len(self.history)  # transitions recorded before this one
+        record: dict[str, Any] = {"sample": n + 1, "frozen": self.frozen, "updates": 0, "skips": 0}
+        if self.log_interval and n % self.log_interval == 0:
+            record.update(self.discrepancy(window))
+            self.counters["measurements"] += 1
+        self.history.append(record)
+        self._batch_records.append(record)
+        if self.logger is not None:
+            for key in ("discrepancy", "force_discrepancy"):
+                if key in record:
+                    self.logger.log_scalar(f"adaol/{key}", record[key], step=record["sample"])
+
+    def _trainer_next_sample(self, batch: TensorDictBase) -> TensorDictBase:
+        sample = self.next_sample(batch)
+        if sample is None:  # the Trainer ends its optimisation loop on StopIteration
+            raise StopIteration
+        return sample
+
+    @torch.no_grad()
+    def discrepancy(self, window: TensorDictBase) -> dict[str, float]:
+        """``mean((E(o′) − E(ô′))²)`` over latent elements (and the future force's, raw units) of one transition."""
+        policy, out = self.policy, {}
+        work = window.clone(False)
+        policy.imagine(work, num_steps=self.discrepancy_steps, generator=self.generator)
+        if policy.has("world_model"):
+            real = policy.encode(window, future=True)
+            imagined = work.get(policy.keys.imagined_latents).to(real)
+            out["discrepancy"] = float((real - imagined).pow(2).mean())
+        if policy.has("force"):
+            real = window.get(("next", policy.keys.force))[:, : policy.horizons.horizon].float()
+            imagined = work.get(policy.keys.imagined_force).float()
+            out["force_discrepancy"] = float((real - imagined).pow(2).mean())
+        return out
+
+    # -- the update ------------------------------------------------------------------------------
+    def _is_outlier(self, value: float) -> bool:
+        if len(self._losses) < self.outlier_warmup:
+            return False
+        hist = torch.tensor(list(self._losses))
+        med = float(hist.median())
+        mad = float((hist - med).abs().median()) * 1.4826
+        spread = max(mad, 0.05 * abs(med), 1e-8)
+        return value > med + self.outlier_k * spread
+
+    def update(self, window: TensorDictBase) -> TensorDictBase:
+        """One safe gradient step on the LoRA parameters with the mode-II loss of ``window``."""
+        losses = self.loss(window)
+        loss = losses["loss_world_model"] + losses["loss_force"]
+        value = float(loss.detach())
+        status = "updated"
+        grad_norm = float("nan")
+        if not math.isfinite(value):
+            status = "skipped_nonfinite"
+        elif self._is_outlier(value):
+            status = "skipped_outlier"
+        if math.isfinite(value):
+            self._losses.append(value)
+        if status == "updated":
+            self.optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            if self.max_grad_norm is not None:
+                grad_norm = float(torch.nn.utils.clip_grad_norm_(self.params, self.max_grad_norm))
+            else:
+                grad_norm = float(torch.norm(torch.stack([p.grad.norm() for p in self.params if p.grad is not None])))
+            if not math.isfinite(grad_norm):
+                status = "skipped_grad"
+            else:
+                before = [p.detach().clone() for p in self.params]
+                self.optimizer.step()
+                if not all(bool(torch.isfinite(p).all()) for p in self.params):
+                    with torch.no_grad():
+                        for p, b in zip(self.params, before):
+                            p.copy_(b)
+                    self.optimizer = self._make_optimizer()
+                    status = "reverted"
+                else:
+                    self._bound()
+                    self._restore()
+            self.optimizer.zero_grad(set_to_none=True)
+        self.counters["updates" if status == "updated" else status] += 1
+        record = self._batch_records[-1] if self._batch_records else None
+        if record is not None:
+            record.setdefault("losses", []).append(value)
+            record["updates"] += status == "updated"
+            record["skips"] += status != "updated"
+        return TensorDict({
+            "loss_world_model": losses["loss_world_model"].detach(), "loss_force": losses["loss_force"].detach(),
+            "grad_norm": torch.tensor(grad_norm), "updated": torch.tensor(float(status == "updated")),
+        }, batch_size=[])
+
+    @torch.no_grad()
+    def _bound(self) -> None:
+        for a, b, scale, bound in self._bounds:
+            # ‖s·B·A‖_F² = s²·tr((BᵀB)(AAᵀ)), r×r products only
+            norm = scale * float(torch.trace((b.T @ b) @ (a @ a.T)).clamp_min(0).sqrt())
+            if norm > bound:
+                b.mul_(bound / norm)
+                self.counters["clamped"] += 1
+
+    @torch.no_grad()
+    def _restore(self) -> None:
+        if self.restore_prob <= 0:
+            return
+        for p, p0 in zip(self.params, self._pretrained):
+            mask = torch.rand(p.shape, generator=self.generator) < self.restore_prob
+            p.copy_(torch.where(mask.to(p.device), p0, p))
+        self.counters["restores"] += 1
+
+    # -- plain Python ------------------------------------------------------------------------------
+    def observe(self, batch: TensorDictBase) -> dict[str, Any]:
+        """Ingest ``batch`` and adapt on every transition it completed (no Trainer needed); returns :meth:`log_batch`."""
+        self.ingest(batch)
+        while (sample := self.next_sample()) is not None:
+            self.update(sample)
+        return self.log_batch(batch)
+
+    def log_batch(self, batch: TensorDictBase | None = None) -> dict[str, Any]:
+        """``post_steps_log`` stage: counters and this batch's mean discrepancy (``adaol/...`` keys for a Trainer)."""
+        records, self._batch_records = self._batch_records, []
+        out: dict[str, Any] = dict(self.counters)
+        for key in ("discrepancy", "force_discrepancy"):
+            values = [r[key] for r in records if key in r]
+            if values:
+                out[key] = sum(values) / len(values)
+        out["batch_samples"] = len(records)
+        return out
+
+    def _trainer_log(self, batch: TensorDictBase) -> dict[str, float]:
+        return {f"adaol/{k}": float(v) for k, v in self.log_batch(batch).items()}
+
+    # -- torchrl Trainer ------------------------------------------------------------------------------
+    def register(self, trainer: Trainer, name: str = "adaol") -> None:
+        if trainer.optimization_stepper is not self.stepper:
+            raise ValueError("AdaOLHook.register: build the Trainer with optimization_stepper=hook.stepper and "
+                             "optim_steps_per_batch=None (see make_adaol_trainer)")
+        trainer.register_op("batch_process", self.ingest)
+        trainer.register_op("process_optim_batch", self._trainer_next_sample)
+        trainer.register_op("post_steps_log", self._trainer_log)
+        trainer.register_module(name, self)
+
+    def state_dict(self) -> dict[str, Any]:
+        """Adapters, pre-trained adapters, optimiser, counters and the outlier history (not the step buffer)."""
+        return {
+            "adapters": [p.detach().clone() for p in self.params],
+            "pretrained": [p.clone() for p in self._pretrained],
+            "optimizer": self.optimizer.state_dict(),
+            "counters": dict(self.counters),
+            "losses": list(self._losses),
+            "frozen": self.frozen,
+            "generator": self.generator.get_state(),
+        }
+
+    def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        adapters = state_dict["adapters"]
+        if len(adapters) != len(self.params) or any(a.shape != p.shape for a, p in zip(adapters, self.params)):
+            raise ValueError(f"AdaOLHook.load_state_dict: {len(adapters)} adapter tensors do not fit the policy's "
+                             f"{len(self.params)} LoRA parameters")
+        with torch.no_grad():
+            for p, a in zip(self.params, adapters):
+                p.copy_(a)
+            for p0, a in zip(self._pretrained, state_dict["pretrained"]):
+                p0.copy_(a)
+        self.optimizer = self._make_optimizer()
+        self.optimizer.load_state_dict(state_dict["optimizer"])
+        self.counters = {name: int(state_dict["counters"].get(name, 0)) for name in COUNTERS}
+        self._losses = deque(state_dict["losses"], maxlen=self.outlier_window)
+        self.frozen = bool(state_dict["frozen"])
+        self.generator.set_state(state_dict["generator"])
+
+
+def make_adaol_trainer(collector, hook: AdaOLHook, *, total_frames: int, logger=None, log_interval: int = 1,
+                       progress_bar: bool = False, **kwargs) -> Trainer:
+    """A torchrl :class:`~torchrl.trainers.Trainer` that adapts online with ``hook`` on ``collector``'s batches.
+
+    The stepper owns its optimiser (no deprecated ``optimizer=`` path); ``optim_steps_per_batch=None``
+    lets the hook decide how many updates a batch gets (``updates_per_sample`` per completed transition).
+    """
+    trainer = Trainer(collector=collector, total_frames=total_frames, frame_skip=1, optim_steps_per_batch=None,
+                      loss_module=hook.loss, optimization_stepper=hook.stepper, logger=logger,
+                      log_interval=log_interval, progress_bar=progress_bar, **kwargs)
+    hook.register(trainer)
+    return trainer

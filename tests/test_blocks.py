@@ -8,6 +8,15 @@ from awp_rl.modules.blocks import Attention
 from awp_rl.modules.rope import apply_rope, rope_1d, rope_3d
 
 
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    """Tiny models: one thread is faster, and the machine's cores are shared."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 def _rotate(x: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor, idx) -> torch.Tensor:
     """Rotate vectors x [n, hd] by the RoPE angles of token positions ``idx`` of a table."""
     return apply_rope(x[None, None], cos[idx], sin[idx])[0, 0]

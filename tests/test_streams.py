@@ -10,6 +10,15 @@ from tensordict.nn import TensorDictModule
 from awp_rl.modules import ActionExpert, ForcePredictor, WorldModel, preset
 
 
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    """Tiny models: one thread is faster, and the machine's cores are shared."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 def _randomise(module: torch.nn.Module, seed: int = 0) -> None:
     """Non-zero weights everywhere (adaLN-Zero outputs exactly zero at init)."""
     g = torch.Generator().manual_seed(seed)

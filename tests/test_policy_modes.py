@@ -1,0 +1,267 @@
+"""AdaWorldPolicy: shapes and keys of every stream subset, single- and multi-view, in both modes
+and every fusion; masking (what each mode reads and generates); the sampler keeps known tokens;
+fusion carries information between streams."""
+import itertools
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from awp_rl.modules import (ActionExpert, AdaWorldPolicy, AWPKeys, ForcePredictor, PixelPatchTokenizer, WorldModel,
+                            euler_sample, preset)
+
+FUSIONS = ["mmsa", "cross_attention", "concat"]
+SUBSETS = [s for s in itertools.product([False, True], repeat=3) if any(s)]  # (world model, action, force)
+MULTI_VIEW = ("pixels", "pixels_wrist")
+B = 2
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    """Tiny models: one thread is faster, and the machine's cores are shared."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def _subset_id(s) -> str:
+    return "+".join(n for n, on in zip(("wm", "act", "force"), s) if on)
+
+
+def _make_policy(wm=True, act=True, force=True, fusion="mmsa", views=("pixels",), randomise=True,
+                 num_steps=3) -> AdaWorldPolicy:
+    torch.manual_seed(0)
+    sizes = preset("tiny", latent_channels=192)
+    policy = AdaWorldPolicy(WorldModel(sizes.world_model) if wm else None,
+                            ActionExpert(sizes.action_expert) if act else None,
+                            ForcePredictor(sizes.force_predictor) if force else None,
+                            tokenizer=PixelPatchTokenizer(8) if wm else None, horizons=sizes.horizons,
+                            fusion=fusion, keys=AWPKeys(views=views), num_steps=num_steps)
+    if randomise:  # adaLN-Zero gives zero velocities at init, which would hide every dependence
+        g = torch.Generator().manual_seed(1)
+        with torch.no_grad():
+            for p in policy.parameters():
+                p.copy_(torch.randn(p.shape, generator=g) * 0.1)
+    return policy
+
+
+def _make_td(views=("pixels",), b=B, seed=2) -> TensorDict:
+    g = torch.Generator().manual_seed(seed)
+    data = {"state": torch.randn(b, 2, 2, generator=g), "force": torch.randn(b, 2, 6, generator=g),
+            ("next", "force"): torch.randn(b, 8, 6, generator=g), "action": torch.randn(b, 8, 2, generator=g)}
+    for view in views:
+        data[view] = torch.randint(0, 256, (b, 2, 3, 32, 32), dtype=torch.uint8, generator=g)
+        data[("next", view)] = torch.randint(0, 256, (b, 2, 3, 32, 32), dtype=torch.uint8, generator=g)
+    return TensorDict(data, batch_size=[b])
+
+
+def _gen(seed=0):
+    return torch.Generator().manual_seed(seed)
+
+
+def _differs(a, b, tol=1e-4) -> bool:
+    return bool((a - b).abs().max() > tol)
+
+
+# -- shapes and keys ----------------------------------------------------------------------------
+@pytest.mark.parametrize("views", [("pixels",), MULTI_VIEW], ids=["1view", "2views"])
+@pytest.mark.parametrize("subset", SUBSETS, ids=_subset_id)
+@pytest.mark.parametrize("fusion", FUSIONS)
+def test_shapes_and_keys(fusion, subset, views):
+    wm, act, force = subset
+    policy = _make_policy(wm, act, force, fusion, views, randomise=False, num_steps=2)
+    td = _make_td(views)
+    expected_in = (list(views) if wm else []) + ["state"] + (["force"] if force else [])
+    assert policy.in_keys == expected_in
+    if act:
+        out = policy.act(td.exclude("action"))
+        assert out["action"].shape == (B, 8, 2) and out["action"].dtype == torch.float32
+        assert ("next", "latents_imagined") not in out.keys(True) and ("next", "force_imagined") not in out.keys(True)
+    else:
+        with pytest.raises(ValueError, match="needs an action expert"):
+            policy.act(td.clone())
+    if wm or force:
+        out = policy.imagine(td.clone())
+        keys = set(out.keys(True))
+        assert (("next", "latents_imagined") in keys) == wm
+        assert (("next", "force_imagined") in keys) == force
+        if wm:  # [B, V, T_f, C, h, w]: 32x32 pixels / patch 8 -> 4x4 latents of 3*8*8 channels
+            assert out["next", "latents_imagined"].shape == (B, len(views), 2, 192, 4, 4)
+        if force:
+            assert out["next", "force_imagined"].shape == (B, 8, 6)
+        torch.testing.assert_close(out["action"], td["action"])  # the given action is not overwritten
+    else:
+        with pytest.raises(ValueError, match="needs a world model or a force predictor"):
+            policy.imagine(td.clone())
+
+
+@pytest.mark.parametrize("fusion", FUSIONS)
+def test_in_keys_are_exactly_what_act_reads(fusion):
+    policy = _make_policy(fusion=fusion, views=MULTI_VIEW, randomise=False, num_steps=2)
+    td = _make_td(MULTI_VIEW).select(*policy.in_keys)
+    assert policy(td)["action"].shape == (B, 8, 2)  # forward = act, on the in_keys alone
+    for key in policy.in_keys:
+        with pytest.raises(KeyError, match=repr(key)):
+            policy.act(td.exclude(key))
+
+
+_NO_ACTION_XFAIL = pytest.mark.xfail(strict=True, reason=(
+    "policy.py: without an action expert out_keys is always [('next','latents_imagined')] (also for a "
+    "force-only policy) and forward() runs act(), which raises; forward should imagine and out_keys list "
+    "the imagined keys it writes"))
+
+
+@pytest.mark.parametrize("subset", [pytest.param(s, marks=() if s[1] else _NO_ACTION_XFAIL) for s in SUBSETS],
+                         ids=_subset_id)
+def test_forward_writes_the_out_keys(subset):
+    policy = _make_policy(*subset, randomise=False, num_steps=2)
+    out = policy(_make_td().exclude("action") if subset[1] else _make_td())
+    written = set(out.keys(True))
+    assert set(policy.out_keys) <= written, (policy.out_keys, written)
+
+
+def test_unbatched_tensordict():
+    policy = _make_policy(randomise=False, num_steps=2)
+    td = _make_td(b=1)[0]
+    assert td.batch_size == torch.Size([])
+    assert policy.act(td.clone())["action"].shape == (8, 2)
+    out = policy.imagine(td.clone())
+    assert out["next", "latents_imagined"].shape == (1, 2, 192, 4, 4)
+    assert out["next", "force_imagined"].shape == (8, 6)
+
+
+@pytest.mark.parametrize("num_steps", [2, 5, 10, 20])
+def test_sampling_steps(num_steps):
+    policy = _make_policy(force=False)
+    td = _make_td()
+    a = policy.act(td.clone(), num_steps=num_steps, generator=_gen())["action"]
+    assert a.shape == (B, 8, 2) and torch.isfinite(a).all()
+    other = policy.act(td.clone(), num_steps=1 if num_steps != 1 else 3, generator=_gen())["action"]
+    assert _differs(a, other)  # the step count is used
+
+
+def test_same_generator_same_sample():
+    policy = _make_policy()
+    td = _make_td()
+    a1 = policy.act(td.clone(), generator=_gen(5))["action"]
+    a2 = policy.act(td.clone(), generator=_gen(5))["action"]
+    a3 = policy.act(td.clone(), generator=_gen(6))["action"]
+    assert torch.equal(a1, a2) and _differs(a1, a3)
+
+
+# -- masking --------------------------------------------------------------------------------------
+@pytest.mark.parametrize("fusion", FUSIONS)
+def test_mode_one_ignores_the_future(fusion):
+    """In mode I future observations take no part: replacing ("next", ...) changes nothing."""
+    policy = _make_policy(fusion=fusion, views=MULTI_VIEW)
+    td = _make_td(MULTI_VIEW)
+    other = td.clone()
+    for key in [("next", v) for v in MULTI_VIEW]:
+        other[key] = 255 - other[key]
+    other["next", "force"] = other["next", "force"] * 10 + 3
+    a = policy.act(td.exclude("action"), generator=_gen())["action"]
+    assert torch.equal(a, policy.act(other.exclude("action"), generator=_gen())["action"])
+    assert torch.equal(a, policy.act(td.exclude("action", "next"), generator=_gen())["action"])
+    # ... while the history is read: other history pixels give another action
+    hist = td.clone()
+    hist["pixels"] = 255 - hist["pixels"]
+    assert _differs(a, policy.act(hist.exclude("action"), generator=_gen())["action"])
+
+
+@pytest.mark.parametrize("fusion", ["mmsa", "concat"])
+def test_mode_two_reads_the_given_action(fusion):
+    """In mode II the action chunk is an input: another action gives another imagined future."""
+    policy = _make_policy(fusion=fusion)
+    td = _make_td()
+    out = policy.imagine(td.clone(), generator=_gen())
+    other = td.clone()
+    other["action"] = other["action"] + 1.0
+    out2 = policy.imagine(other, generator=_gen())
+    assert _differs(out["next", "latents_imagined"], out2["next", "latents_imagined"])
+    assert _differs(out["next", "force_imagined"], out2["next", "force_imagined"])
+    # the recorded future is a target, never an input
+    fut = td.clone()
+    fut["next", "pixels"] = 255 - fut["next", "pixels"]
+    fut["next", "force"] = fut["next", "force"] + 5
+    out3 = policy.imagine(fut, generator=_gen())
+    assert torch.equal(out["next", "latents_imagined"], out3["next", "latents_imagined"])
+    assert torch.equal(out["next", "force_imagined"], out3["next", "force_imagined"])
+
+
+def test_euler_sample_returns_known_entries_exactly():
+    g = _gen(3)
+    x = torch.randn(4, 5, 3, generator=g)
+    mask = (torch.rand(4, 5, generator=g) > 0.5).float()
+    calls = []
+
+    def wild_velocity(flow, t):  # large, input-dependent velocities everywhere, known entries included
+        calls.append(t.clone())
+        xt, _ = flow["a"]
+        return {"a": 1e3 * torch.sin(xt * 7.0) + 50.0}
+
+    out = euler_sample(wild_velocity, {"a": (x, mask)}, num_steps=5, generator=_gen())
+    known = mask.bool()
+    assert torch.equal(out["a"][known], x[known])
+    assert (out["a"][~known] - x[~known]).abs().min() > 1.0  # targets moved
+    assert len(calls) == 5
+    torch.testing.assert_close(torch.stack([c[0] for c in calls]), torch.tensor([1.0, 0.8, 0.6, 0.4, 0.2]))
+
+
+@pytest.mark.parametrize("fusion", FUSIONS)
+@pytest.mark.parametrize("mode", ["act", "imagine"])
+def test_policy_sampler_keeps_known_tokens(fusion, mode):
+    policy = _make_policy(fusion=fusion, views=MULTI_VIEW)
+    p = policy.prepare(_make_td(MULTI_VIEW), action=True)
+    flow = policy.flow(p, mode)
+    out = policy.sample(flow, p.state, None, 3, _gen())
+    for name, (x, mask) in flow.items():
+        known = mask.bool()
+        assert torch.equal(out[name][known], x[known]), name
+        if not known.all():
+            assert _differs(out[name][~known], x[~known]), name
+    t_c = p.latents.shape[2]
+    assert torch.equal(out["world_model"][:, :, :t_c], p.latents)
+    assert torch.equal(out["force"][:, :2], p.force)
+    if mode == "imagine":
+        assert torch.equal(out["action"], p.action)
+
+
+# -- fusion -----------------------------------------------------------------------------------------
+def _action_with_force(policy, td, scale):
+    td = td.exclude("action")
+    td["force"] = td["force"] * scale + (scale - 1.0)
+    return policy.act(td, generator=_gen())["action"]
+
+
+@pytest.mark.parametrize("fusion", ["mmsa", "concat"])
+def test_force_history_reaches_the_action(fusion):
+    """Under joint attention (mmsa, and concat's shared blocks) the force history conditions the action."""
+    policy = _make_policy(fusion=fusion)
+    td = _make_td()
+    a = _action_with_force(policy, td, 1.0)
+    assert torch.equal(a, _action_with_force(policy, td, 1.0))
+    assert _differs(a, _action_with_force(policy, td, 3.0))
+
+
+def test_cross_attention_is_one_way():
+    """Under cross_attention the streams attend to themselves and to the world model only: the force
+    history no longer reaches the action, the observation history still does."""
+    policy = _make_policy(fusion="cross_attention")
+    td = _make_td()
+    a = _action_with_force(policy, td, 1.0)
+    torch.testing.assert_close(a, _action_with_force(policy, td, 3.0), atol=1e-6, rtol=0)
+    hist = td.clone()
+    hist["pixels"] = 255 - hist["pixels"]
+    assert _differs(a, policy.act(hist.exclude("action"), generator=_gen())["action"])
+
+
+def test_fusions_build_different_models():
+    mmsa, cross, concat = (_make_policy(fusion=f, randomise=False) for f in FUSIONS)
+    n = lambda pol: sum(p.numel() for p in pol.parameters())  # noqa: E731
+    assert n(mmsa) == n(cross)  # same weights, another attention pattern
+    assert n(concat) < n(mmsa)  # one shared set of blocks (the primary stream's)
+    assert len(concat.net("action").blocks) == 0 and len(concat.net("force").blocks) == 0
+    assert len(concat.net("world_model").blocks) == preset("tiny").world_model.depth
+    with pytest.raises(ValueError, match="unknown fusion 'sum'"):
+        _make_policy(fusion="sum", randomise=False)

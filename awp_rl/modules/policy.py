@@ -289,6 +289,17 @@ class AdaWorldPolicy(TensorDictModuleBase):
             raise TypeError(f"key {key!r}: expected uint8 or float pixels, got {x.dtype}")
         return x[:, -steps:] if history else x[:, :steps]
 
+    def _text(self, text: torch.Tensor, key) -> torch.Tensor:
+        """Check a text embedding [B, L, D] against every stream that reads text."""
+        if not text.is_floating_point():
+            raise TypeError(f"key {key!r}: expected a floating-point text embedding, got {text.dtype}")
+        widths = {f"{n}.{f}": getattr(self.net(n).cfg, f) for n in self.stream_names() for f in ("text_dim", "text_pool_dim")}
+        widths = {n: w for n, w in widths.items() if w}
+        if text.dim() != 3 or any(text.shape[-1] != w for w in widths.values()):
+            raise _shape_error(key, text.shape, f"[B, L, D] with D = {sorted(set(widths.values())) or 'any'} "
+                                                f"(text width of the streams {widths})")
+        return text
+
     @torch.no_grad()
     def encode(self, td: TensorDictBase, future: bool = False, batch: int | None = None,
                keys: AWPKeys | None = None) -> torch.Tensor:
@@ -323,7 +334,7 @@ class AdaWorldPolicy(TensorDictModuleBase):
             p.state = self._norm("state", self._seq(td, k.state, 1, state_dim, "history (last state)", b)[:, -1]).to(dev)
         text = td.get(k.text, None)
         if text is not None:
-            p.text = text.reshape(b, *text.shape[td.batch_dims:]).to(dev)
+            p.text = self._text(text.reshape(b, *text.shape[td.batch_dims:]), k.text).to(dev)
         if self.has("force"):
             fdim = self.net("force").cfg.in_channels
             p.force = self._norm("force", self._seq(td, k.force, h.n_force_history, fdim, "history force", b)).to(dev)

@@ -1,0 +1,190 @@
+"""LIBERO recipe: fail-fast messages without LIBERO, and the data/training side on a fake LeRobot dataset."""
+import importlib.util
+import io
+import json
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from omegaconf import OmegaConf
+from tensordict import TensorDict
+
+pa = pytest.importorskip("pyarrow")
+pq = pytest.importorskip("pyarrow.parquet")
+Image = pytest.importorskip("PIL.Image")
+
+ROOT = Path(__file__).resolve().parents[1]
+RECIPE = ROOT / "recipes" / "libero"
+LENGTHS = (10, 12)
+TASKS = ("put the bowl on the plate", "open the drawer")
+TINY = ["model.preset=tiny", "model.horizons.history=2", "model.horizons.horizon=8", "model.horizons.future_frames=2",
+        "model.horizons.frame_stride=4", "model.num_steps=2", "env.image_size=32", "train.batch_size=2",
+        "tokenizer.kind=pixel_patch", "+tokenizer.patch=8", "~tokenizer.latent_channels", "~tokenizer.downsample",
+        "tokenizer.train.steps=0", "train.log_every=1", "train.bf16=false", "logger.backend=none"]
+
+
+def _recipe():
+    spec = importlib.util.spec_from_file_location("libero_recipe_main", RECIPE / "main.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _cfg(*overrides):
+    from hydra import compose, initialize_config_dir
+
+    with initialize_config_dir(config_dir=str(RECIPE), version_base="1.3"):
+        return compose("config", overrides=list(overrides))
+
+
+def _png(frame):
+    buf = io.BytesIO()
+    Image.fromarray(frame).save(buf, format="PNG")
+    return {"bytes": buf.getvalue(), "path": None}
+
+
+def _write_fake_libero(root: Path) -> Path:
+    """A LeRobot v2.1 dataset in the layout of the LIBERO ones: two cameras (48x48 here), 8-d state, 7-d action."""
+    rng = np.random.default_rng(0)
+    image_struct = pa.struct([("bytes", pa.binary()), ("path", pa.string())])
+    features = {
+        "observation.images.image": {"dtype": "image", "shape": [48, 48, 3]},
+        "observation.images.wrist_image": {"dtype": "image", "shape": [48, 48, 3]},
+        "observation.state": {"dtype": "float32", "shape": [8]},
+        "action": {"dtype": "float32", "shape": [7]},
+        **{k: {"dtype": "int64", "shape": [1]} for k in ("episode_index", "frame_index", "index", "task_index")},
+        "timestamp": {"dtype": "float32", "shape": [1]},
+    }
+    (root / "meta").mkdir(parents=True)
+    (root / "data" / "chunk-000").mkdir(parents=True)
+    info = {"codebase_version": "v2.1", "fps": 10, "chunks_size": 1000, "features": features,
+            "data_path": "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet",
+            "total_episodes": len(LENGTHS), "total_frames": sum(LENGTHS)}
+    (root / "meta" / "info.json").write_text(json.dumps(info))
+    (root / "meta" / "episodes.jsonl").write_text("\n".join(
+        json.dumps({"episode_index": e, "tasks": [TASKS[e]], "length": n}) for e, n in enumerate(LENGTHS)))
+    (root / "meta" / "tasks.jsonl").write_text("\n".join(
+        json.dumps({"task_index": i, "task": t}) for i, t in enumerate(TASKS)))
+    start = 0
+    for e, n in enumerate(LENGTHS):
+        frames = rng.integers(0, 256, (2, n, 48, 48, 3), dtype=np.uint8)
+        table = pa.table({
+            "observation.images.image": pa.array([_png(f) for f in frames[0]], image_struct),
+            "observation.images.wrist_image": pa.array([_png(f) for f in frames[1]], image_struct),
+            "observation.state": pa.array(rng.normal(size=(n, 8)).astype(np.float32).tolist(), pa.list_(pa.float32())),
+            "action": pa.array(rng.uniform(-1, 1, (n, 7)).astype(np.float32).tolist(), pa.list_(pa.float32())),
+            "episode_index": pa.array([e] * n, pa.int64()), "frame_index": pa.array(range(n), pa.int64()),
+            "index": pa.array(range(start, start + n), pa.int64()), "task_index": pa.array([e] * n, pa.int64()),
+            "timestamp": pa.array([i / 10 for i in range(n)], pa.float32()),
+        })
+        pq.write_table(table, root / "data" / "chunk-000" / f"episode_{e:06d}.parquet")
+        start += n
+    return root
+
+
+def _text_file(tmp_path) -> Path:
+    table = {t: torch.full((3, 16), float(i + 1)) for i, t in enumerate(TASKS)}
+    path = tmp_path / "text.pt"
+    torch.save(table, path)
+    return path
+
+
+def _run(*args, timeout=240):
+    env = dict(os.environ, PYTHONPATH=str(ROOT), OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+    return subprocess.run([sys.executable, str(RECIPE / "main.py"), *args], capture_output=True, text=True,
+                          cwd=ROOT, env=env, timeout=timeout)
+
+
+def test_fail_fast_names_every_missing_piece(tmp_path, monkeypatch):
+    recipe = _recipe()
+    problems = recipe.missing_requirements(_cfg())
+    text = "\n".join(problems)
+    assert "data.path" in text and "meta/info.json" in text
+    if importlib.util.find_spec("libero") is None:
+        assert "'libero'" in text and "git clone https://github.com/Lifelong-Robot-Learning/LIBERO" in text
+    assert recipe.missing_requirements(_cfg(f"data.path={_write_fake_libero(tmp_path / 'ds')}",
+                                            "eval.enabled=false")) == []
+    bad = "\n".join(recipe.missing_requirements(_cfg(f"data.path={tmp_path}", "eval.enabled=false",
+                                                     f"text.embeddings={tmp_path / 'none.pt'}")))
+    assert "not a LeRobot dataset" in bad and "text.embeddings" in bad
+    # a libero package without its assets (the PyPI case)
+    fake = tmp_path / "site" / "libero" / "libero"
+    (fake / "bddl_files").mkdir(parents=True)
+    (fake / "bddl_files" / "x.bddl").write_text("")
+    monkeypatch.setattr(recipe, "_libero_root", lambda: fake)
+    msgs = "\n".join(recipe.missing_requirements(_cfg(f"data.path={tmp_path / 'ds'}")))
+    assert "LIBERO assets missing" in msgs and "init_files" in msgs and "bddl_files" not in msgs
+    with pytest.raises(recipe.RequirementsError, match="cannot run here"):
+        recipe.check_requirements(_cfg())
+
+
+@pytest.mark.skipif(importlib.util.find_spec("libero") is not None, reason="LIBERO is installed here")
+def test_script_exits_with_the_message_without_libero(tmp_path):
+    out = _run(f"output_dir={tmp_path / 'out'}")
+    assert out.returncode == 2, out.stderr[-2000:]
+    assert "'libero'" in out.stderr and "data.path" in out.stderr
+    assert not (tmp_path / "out" / "config.json").exists()  # nothing was done before the check
+
+
+def test_data_side_windows_text_and_one_train_step(tmp_path):
+    recipe = _recipe()
+    from awp_rl.builders import make_loss, make_normalizers, make_optimizer, make_sampler, make_tokenizer
+    from awp_rl.training import Trainer
+
+    ds = _write_fake_libero(tmp_path / "ds")
+    cfg = _cfg(f"data.path={ds}", f"output_dir={tmp_path / 'out'}", f"text.embeddings={_text_file(tmp_path)}",
+               "eval.enabled=false", *TINY)
+    storage = recipe.load_libero_data(cfg, progress=False)
+    assert len(storage) == sum(LENGTHS)
+    assert len(recipe.load_libero_data(cfg, progress=False)) == sum(LENGTHS)  # reopened from the cache
+    dims = recipe.data_dims(storage)
+    assert dims == {"action_dim": 7, "state_dim": 8, "views": ("pixels", "pixels_wrist"), "image_hw": (48, 48)}
+    text = recipe.load_task_text(cfg)
+    tasks = recipe._task_strings(ds)
+    windows = recipe.LiberoWindows(make_sampler(cfg, storage), storage, 32, dims["views"], text, tasks)
+    batch = windows.sample()
+    assert batch["pixels"].shape == (2, 2, 3, 32, 32) and batch["pixels_wrist"].dtype == torch.uint8
+    assert batch["next", "pixels"].shape == (2, 2, 3, 32, 32)
+    assert batch["state"].shape == (2, 2, 8) and batch["action"].shape == (2, 8, 7)
+    for i, e in enumerate(batch["episode"].tolist()):  # each window carries its episode's instruction
+        assert torch.equal(batch["text_embedding"][i], text[TASKS[e]])
+
+    tokenizer = make_tokenizer(cfg)
+    policy = recipe.make_libero_policy(cfg, dims, tokenizer, make_normalizers(cfg, storage), text_dim=16)
+    assert policy.keys.views == ("pixels", "pixels_wrist") and policy.horizons.horizon == 8
+    before = [p.detach().clone() for p in policy.parameters() if p.requires_grad]
+    optimizer = make_optimizer(cfg, policy.parameters())
+    trainer = Trainer(policy, make_loss(cfg, policy), windows, optimizer, steps=1, ema_decay=None, progress=False)
+    summary = trainer.train()
+    assert summary.steps == 1 and math.isfinite(summary.final_loss)
+    after = [p for p in policy.parameters() if p.requires_grad]
+    assert any(not torch.equal(a, b) for a, b in zip(after, before))
+    policy.act(batch)  # the trained policy acts on the windows' layout, text included
+    assert batch["action"].shape == (2, 8, 7)
+
+
+def test_state_conversion_to_axis_angle():
+    recipe = _recipe()
+    axis = torch.tensor([1.0, 2.0, -2.0]) / 3.0
+    angle = 0.7
+    quat = torch.cat([axis * math.sin(angle / 2), torch.tensor([math.cos(angle / 2)])])
+    assert torch.allclose(recipe.quat_to_axis_angle(quat), axis * angle, atol=1e-6)
+    assert torch.equal(recipe.quat_to_axis_angle(torch.tensor([0.0, 0.0, 0.0, 1.0])), torch.zeros(3))
+    state = torch.cat([torch.tensor([0.1, 0.2, 0.3]), quat, torch.tensor([0.04, -0.04])])  # LiberoEnv's 9-d state
+    out = recipe.QuatToAxisAngle()(TensorDict(state=state.expand(2, 9)))["state"]
+    assert out.shape == (2, 8) and torch.allclose(out[0, 3:6], axis * angle, atol=1e-6)
+    assert torch.equal(out[0, :3], state[:3]) and torch.equal(out[0, 6:], state[7:])
+
+
+def test_script_trains_on_fake_data(tmp_path):
+    ds = _write_fake_libero(tmp_path / "ds")
+    out = _run(f"data.path={ds}", f"output_dir={tmp_path / 'out'}", "eval.enabled=false", "train.steps=2",
+               f"text.embeddings={_text_file(tmp_path)}", *TINY)
+    assert out.returncode == 0, out.stderr[-3000:]
+    assert (tmp_path / "out" / "checkpoints" / "last.pt").is_file() and (tmp_path / "out" / "config.json").is_file()
+    assert "[train]" in out.stdout

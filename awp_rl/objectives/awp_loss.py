@@ -119,12 +119,18 @@ class AWPLoss(LossModule):
 
     @property
     def in_keys(self):
-        k = self.tensor_keys
-        keys = list(k.views) + [("next", v) for v in k.views] + [k.action]
-        if self.policy._uses_state():
+        # exactly what forward reads: the future only when mode II can be drawn, the action only
+        # with an action expert
+        k, policy, future = self.tensor_keys, self.policy, self.p_action < 1
+        keys = []
+        if policy.has("world_model"):
+            keys += list(k.views) + ([("next", v) for v in k.views] if future else [])
+        if policy.has("action"):
+            keys.append(k.action)
+        if policy._uses_state():
             keys.append(k.state)
-        if self.policy.has("force"):
-            keys += [k.force, ("next", k.force)]
+        if policy.has("force"):
+            keys += [k.force] + ([("next", k.force)] if future else [])
         return keys
 
     @in_keys.setter

@@ -1,7 +1,9 @@
 """Checkpoints: config + weights + normalisers in one file, written atomically.
 
-A checkpoint is a ``torch.save`` dict ``{"format", "version", "config", "state_dict", "extra"}``
-loadable with ``weights_only=True``. Writing goes to a temporary file in the same folder, is
+A checkpoint is a ``torch.save`` dict ``{"format", "version", "config", "state_dict", "extra",
+"checksum"}`` loadable with ``weights_only=True``. ``checksum`` (CRC-32 of the config and of every
+weight's bytes) catches corruption that the zip container does not (torch does not verify the
+CRCs of tensor records); files without it are still read. Writing goes to a temporary file in the same folder, is
 flushed to disk, then renamed over the target, so an interrupted save never leaves a half-written
 checkpoint (the previous one stays intact).
 """
@@ -10,6 +12,7 @@ from __future__ import annotations
 import json
 import os
 import tempfile
+import zlib
 from pathlib import Path
 from typing import Any
 
@@ -54,9 +57,20 @@ def save_checkpoint(path: str | os.PathLike, policy: AdaWorldPolicy, extra: dict
     >>> payload["extra"]["step"], type(loaded).__name__
     (3, 'AdaWorldPolicy')
     """
-    payload = {"format": FORMAT, "version": VERSION, "config": _plain(policy.config()),
-               "state_dict": policy.state_dict(), "extra": extra or {}}
+    config, state_dict = _plain(policy.config()), policy.state_dict()
+    payload = {"format": FORMAT, "version": VERSION, "config": config, "state_dict": state_dict,
+               "extra": extra or {}, "checksum": _checksum(config, state_dict)}
     return atomic_torch_save(payload, path)
+
+
+def _checksum(config: dict, state_dict: dict) -> int:
+    """CRC-32 over the config (as JSON) and every state-dict entry's name, dtype, shape and bytes."""
+    crc = zlib.crc32(json.dumps(config, sort_keys=True).encode())
+    for name in sorted(state_dict):
+        t = state_dict[name]
+        crc = zlib.crc32(f"{name}|{t.dtype}|{tuple(t.shape)}".encode(), crc)
+        crc = zlib.crc32(t.detach().cpu().contiguous().reshape(-1).view(torch.uint8).numpy().tobytes(), crc)
+    return crc
 
 
 def _plain(obj: Any) -> Any:
@@ -86,6 +100,12 @@ def read_checkpoint(path: str | os.PathLike, map_location="cpu") -> dict[str, An
         raise CheckpointError(f"{str(path)!r} is not an awp_rl checkpoint (expected format {FORMAT!r})")
     if payload.get("version") != VERSION:
         raise CheckpointError(f"checkpoint {str(path)!r} has version {payload.get('version')!r}; this awp_rl reads {VERSION}")
+    missing = [k for k in ("config", "state_dict") if not isinstance(payload.get(k), dict)]
+    if missing:
+        raise CheckpointError(f"checkpoint {str(path)!r} is incomplete: no {' / '.join(missing)} dict")
+    if "checksum" in payload and _checksum(payload["config"], payload["state_dict"]) != payload["checksum"]:
+        raise CheckpointError(f"checkpoint {str(path)!r} is corrupt: its weights or config do not match the "
+                              f"checksum stored at save time")
     return payload
 
 
@@ -102,7 +122,11 @@ def load_checkpoint(path: str | os.PathLike, policy: AdaWorldPolicy | None = Non
     payload = read_checkpoint(path, map_location)
     config = payload["config"]
     if policy is None:
-        policy = AdaWorldPolicy.from_config(config)
+        try:
+            policy = AdaWorldPolicy.from_config(config)
+        except (KeyError, TypeError, ValueError) as err:
+            raise CheckpointError(f"checkpoint {str(path)!r} has a config that does not build a policy: "
+                                  f"{type(err).__name__}: {err}") from err
     else:
         diffs = _diff(config, _plain(policy.config()))
         if diffs:

@@ -53,6 +53,7 @@ __all__ = [
     "evaluate_suite",
     "pusht_domains",
     "contact_domains",
+    "imagination_rollout",
 ]
 
 DEMO_SEED_OFFSET = 100_000
@@ -607,3 +608,60 @@ def contact_domains(shifts: Mapping[str, Any] | None = None, original: bool = Tr
     for name, shift in shifts.items():
         domains[name] = functools.partial(_contact_env, shift=shift, **env_kwargs)
     return domains
+
+
+# ---------------------------------------------------------------------------------------------
+# imagined vs real futures in a domain (the paper's qualitative figure)
+# ---------------------------------------------------------------------------------------------
+@torch.no_grad()
+def imagination_rollout(policy, env_factory: EnvFactory, seed: int, *, warmup_steps: int = 0,
+                        num_steps: int | None = None, generator: torch.Generator | None = None) -> TensorDictBase:
+    """One planned chunk executed in a real env, with the real and the imagined future frames.
+
+    From ``env_factory(seed)`` (observations with the policy's frame history), after
+    ``warmup_steps`` steps of the policy's own chunks, the policy samples a chunk (mode I), the
+    env executes all of it, and mode II imagines the future of that chunk from the same history.
+
+    Returns a tensordict ``[1]`` with the history, ``action`` ``[1, T_a, A]``, the real future
+    frames ``("next", view)`` ``[1, T_f, 3, H, W]`` (every ``frame_stride``-th frame after the
+    history) and the decoded imagination ``("next", f"{view}_imagined")`` — the input of
+    :func:`awp_rl.results.save_imagination_grid`.
+    """
+    if not _is_awp(policy):
+        raise TypeError(f"imagination_rollout needs an AdaWorldPolicy, got {type(policy).__name__}")
+    h = policy.horizons
+    env = env_factory(int(seed))
+    try:
+        low, high = _bounds(env)
+
+        def step(td, action):
+            if low is not None:
+                action = action.clamp(low, high)
+            return env.step(td.set(env.action_key, action)).get("next").clone()
+
+        with _eval_mode(policy):
+            td = env.reset()
+            for _ in range(int(warmup_steps) // h.horizon):  # whole chunks, executed open loop
+                for action in policy.act(td.clone(), num_steps=num_steps, generator=generator).get(policy.keys.action):
+                    td = step(td, action)
+            plan = policy.act(td.clone(), num_steps=num_steps, generator=generator).get(policy.keys.action)
+            if low is not None:  # the executed chunk is what mode II imagines the future of
+                plan = plan.clamp(low, high)
+            window = td.clone()
+            frames = {view: [] for view in policy.keys.views}
+            for i, action in enumerate(plan):  # [A]
+                td = step(td, action)
+                if (i + 1) % h.frame_stride == 0 and len(frames[policy.keys.views[0]]) < h.future_frames:
+                    for view in policy.keys.views:
+                        frames[view].append(td.get(view).reshape(-1, *td.get(view).shape[-3:])[-1])  # newest frame
+        got = len(frames[policy.keys.views[0]])
+        if got < h.future_frames:
+            raise RuntimeError(f"the episode ended after {got} of {h.future_frames} future frames; use another seed")
+        window.set(policy.keys.action, plan)
+        for view, seq in frames.items():
+            window.set(("next", view), torch.stack(seq))  # [T_f, 3, H, W]
+        window = window.unsqueeze(0)
+        policy.imagine(window, num_steps=num_steps, generator=generator, decode=True)
+        return window
+    finally:
+        env.close()

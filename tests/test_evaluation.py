@@ -150,3 +150,27 @@ def test_eval_result_summary():
     with pytest.raises(ValueError, match="exactly one"):
         Method("x")
     assert EvalResult.from_dict(r.to_dict()).to_dict() == r.to_dict()
+
+
+def test_imagination_rollout_pairs_real_and_imagined_frames():
+    from awp_rl.evaluation import imagination_rollout
+
+    policy = _tiny_policy()
+    h = policy.horizons
+    window = imagination_rollout(policy, _pixel_env, 4, num_steps=2)
+    assert window.batch_size == (1,) and window["action"].shape == (1, h.horizon, 2)
+    assert window["next", "pixels"].shape == (1, h.future_frames, 3, 32, 32)
+    imagined = window["next", "pixels_imagined"]
+    assert imagined.shape == (1, h.future_frames, 3, 32, 32) and 0 <= imagined.min() and imagined.max() <= 1
+    env = _pixel_env(4)  # replaying the planned chunk gives the real frames, every frame_stride-th step
+    td = env.reset()
+    assert torch.equal(td["pixels"], window["pixels"][0])
+    real = []
+    assert window["action"].min() >= 0 and window["action"].max() <= 512  # the executed (clamped) chunk
+    for i, action in enumerate(window["action"][0]):
+        td = env.step(td.set("action", action))["next"]
+        if (i + 1) % h.frame_stride == 0:
+            real.append(td["pixels"][-1])
+    assert torch.equal(torch.stack(real[:h.future_frames]), window["next", "pixels"][0])
+    warm = imagination_rollout(policy, _pixel_env, 4, warmup_steps=h.horizon, num_steps=2)
+    assert not torch.equal(warm["pixels"], window["pixels"])  # the warm-up chunk moved the scene on

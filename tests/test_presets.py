@@ -1,0 +1,120 @@
+"""Size presets: ``tiny`` < 1 M parameters, ``small`` 10-40 M, ``paper`` on the meta device with the
+paper's stream sizes (world model 1.96 B within 1 %, action/force 0.4 B within 10 %; ``paper_sim``:
+action 0.6 B, no force). ``pytest -s`` prints the figures."""
+import pytest
+import torch
+
+from awp_rl.modules import AdaWorldPolicy, ConvAutoencoderTokenizer, PixelPatchTokenizer, preset
+from awp_rl.modules.config import PRESETS, Horizons, StreamConfig
+
+PAPER_WORLD_MODEL = 1.96e9
+
+
+def _policy(name, device=None, tokenizer=None):
+    tokenizer = tokenizer or ConvAutoencoderTokenizer(latent_channels=16, downsample=8)  # 16 ch like Wan2.1
+    return AdaWorldPolicy.from_preset(name, tokenizer=tokenizer, with_force=name != "paper_sim", device=device)
+
+
+def _report(name, counts):
+    print(f"\n[{name}] " + ", ".join(f"{k} {v / 1e6:,.2f} M" for k, v in counts.items()))
+
+
+def test_tiny_is_under_a_million():
+    policy = _policy("tiny", tokenizer=PixelPatchTokenizer(4))
+    counts = policy.parameter_counts()
+    _report("tiny", counts)
+    streams = sum(v for k, v in counts.items() if k != "tokenizer")
+    assert streams == sum(p.numel() for p in policy.streams.parameters())
+    assert 1e5 < streams < 1e6
+
+
+def test_small_is_10_to_40_million():
+    policy = _policy("small", device="meta")
+    counts = policy.parameter_counts()
+    _report("small", counts)
+    streams = sum(v for k, v in counts.items() if k != "tokenizer")
+    assert 10e6 <= streams <= 40e6
+
+
+@pytest.mark.parametrize("name", ["paper", "paper_sim"])
+def test_paper_sizes_on_meta(name):
+    policy = _policy(name, device="meta")
+    assert all(p.is_meta for p in policy.streams.parameters())  # nothing allocated
+    counts = policy.parameter_counts()
+    _report(name, counts)
+    assert abs(counts["world_model"] / PAPER_WORLD_MODEL - 1) < 0.01
+    target = 0.4e9 if name == "paper" else 0.6e9
+    assert abs(counts["action"] / target - 1) < 0.10
+    if name == "paper":
+        assert abs(counts["force"] / 0.4e9 - 1) < 0.10
+    else:
+        assert "force" not in counts and not policy.has("force")
+    # the streams are joined layer by layer: one depth, one head layout
+    cfgs = [policy.net(n).cfg for n in policy.stream_names()]
+    assert {c.depth for c in cfgs} == {28} and {(c.num_heads, c.head_dim) for c in cfgs} == {(16, 128)}
+    assert policy.net("world_model").cfg.dim == 2048
+
+
+def test_paper_world_model_is_cosmos_2b():
+    wm = preset("paper").world_model
+    assert (wm.dim, wm.depth, wm.num_heads, wm.head_dim, wm.adaln_lora_dim, wm.text_dim) == (2048, 28, 16, 128, 256, 1024)
+    assert wm.patch_size == (1, 2, 2) and wm.rope_scale == (1.0, 3.0, 3.0) and wm.in_channels == 16
+
+
+@pytest.mark.parametrize("name", PRESETS)
+def test_presets_are_consistent(name):
+    sizes = preset(name, latent_channels=12, action_dim=7, force_dim=6, state_dim=9)
+    assert isinstance(sizes.horizons, Horizons)
+    cfgs = [c for c in (sizes.world_model, sizes.action_expert, sizes.force_predictor) if c is not None]
+    assert all(isinstance(c, StreamConfig) for c in cfgs)
+    assert len({(c.num_heads, c.head_dim) for c in cfgs}) == 1  # MMSA needs a shared head layout
+    assert len({c.depth for c in cfgs}) == 1
+    assert sizes.world_model.in_channels == 12 and sizes.action_expert.in_channels == 7
+    assert all(c.state_dim == 9 for c in cfgs)
+    if sizes.force_predictor is not None:
+        assert sizes.force_predictor.in_channels == 6
+    h = sizes.horizons
+    assert h.future_frames * h.frame_stride <= h.horizon
+
+
+def test_paper_horizons():
+    """PushT / LIBERO settings of the paper: history 5, action horizon 20."""
+    h = preset("paper").horizons
+    assert (h.history, h.horizon) == (5, 20)
+
+
+def test_unknown_preset_and_bad_configs_are_named():
+    with pytest.raises(ValueError, match=r"unknown preset 'huge'; expected one of \('tiny'"):
+        preset("huge")
+    with pytest.raises(ValueError, match="StreamConfig.head_dim must be even"):
+        StreamConfig(head_dim=15)
+    with pytest.raises(ValueError, match="StreamConfig.depth must be a positive int, got 0"):
+        StreamConfig(depth=0)
+    with pytest.raises(ValueError, match="unknown StreamConfig fields"):
+        StreamConfig.from_dict({"dim": 8, "width": 3})
+    with pytest.raises(ValueError, match="future_frames\\*frame_stride = 12 must be <= horizon = 8"):
+        Horizons(horizon=8, future_frames=3, frame_stride=4)
+
+
+def test_config_round_trip_from_lists():
+    cfg = preset("tiny").world_model
+    d = cfg.to_dict()
+    d["patch_size"], d["max_size"] = list(d["patch_size"]), list(d["max_size"])  # as from YAML / JSON
+    assert StreamConfig.from_dict(d) == cfg
+
+
+def test_joined_streams_must_share_heads():
+    from dataclasses import replace
+
+    from awp_rl.modules import ActionExpert, WorldModel
+
+    sizes = preset("tiny", latent_channels=48)
+    with pytest.raises(ValueError, match="must share \\(num_heads, head_dim\\)"):
+        AdaWorldPolicy(WorldModel(sizes.world_model), ActionExpert(replace(sizes.action_expert, num_heads=4)),
+                       tokenizer=PixelPatchTokenizer(4))
+    with pytest.raises(ValueError, match="must have equal depth"):
+        AdaWorldPolicy(WorldModel(sizes.world_model), ActionExpert(replace(sizes.action_expert, depth=3)),
+                       tokenizer=PixelPatchTokenizer(4))
+    torch.manual_seed(0)
+    assert AdaWorldPolicy(WorldModel(sizes.world_model), ActionExpert(replace(sizes.action_expert, depth=3)),
+                          tokenizer=PixelPatchTokenizer(4), fusion="concat").fusion == "concat"

@@ -357,3 +357,121 @@ class TestAdaOLHook:
             AdaOLHook(_square_policy(), lr=0.0)
         with pytest.raises(ValueError, match="restore_prob"):
             AdaOLHook(_square_policy(), restore_prob=2.0)
+
+
+@pytest.fixture(scope="module")
+def policy_a():
+    """A tiny policy trained briefly on domain A (both modes: 100 steps of batch 8, Adam 3e-3, ~5 s)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    policy = _square_policy()
+    buf = OnlineTransitionBuffer(history=2, horizon=8, future_frames=2, frame_stride=4, capacity=2048, sample_every=1)
+    data = torch.cat(sum([buf.extend(square_rollout("A", seed=s, steps=40)) for s in range(12)], []))
+    loss = AWPLoss(policy, p_action=0.5, generator=torch.Generator().manual_seed(0))
+    opt = torch.optim.Adam(policy.parameters(), lr=3e-3)
+    g = torch.Generator().manual_seed(0)
+    for _ in range(100):
+        losses = loss(data[torch.randint(len(data), (8,), generator=g)])
+        opt.zero_grad()
+        (losses["loss_action"] + losses["loss_world_model"]).backward()
+        opt.step()
+    torch.set_num_threads(n)
+    return policy
+
+
+def _mode2_loss(policy, windows, repeats=4):
+    """Mode-II loss on ``windows``, averaged over the same ``repeats`` draws of (t, noise) for every model."""
+    loss = AWPLoss(policy, p_action=0.0, generator=torch.Generator().manual_seed(123))
+    with torch.no_grad():
+        return sum(float(loss(windows)["loss_world_model"]) for _ in range(repeats)) / repeats
+
+
+def _mean_discrepancy(hook, windows):
+    hook.generator.manual_seed(7)  # the same imagination noise for every model
+    return sum(hook.discrepancy(windows[i:i + 1])["discrepancy"] for i in range(len(windows))) / len(windows)
+
+
+class TestAdaptation:
+    def test_online_adaptation_beats_the_frozen_model_on_the_shifted_domain(self, policy_a):
+        """Acceptance 2: a model trained on A, adapted online on a stream of B transitions (4 episodes,
+        41 transitions, 2 updates each, lr 1e-3: a tiny model needs ~1e-3, the paper's 5e-7 is for 2B),
+        has a lower mode-II loss and latent discrepancy on held-out B episodes than the frozen model."""
+        held_out_b = _probe(4, seed=100, domain="B")
+        frozen, adapted = copy.deepcopy(policy_a), copy.deepcopy(policy_a)
+        frozen_hook = _hook(frozen, log_interval=0)
+        hook = _hook(adapted, log_interval=0, buffer={"sample_every": 4})
+        for seed in range(200, 204):
+            stats = hook.observe(square_rollout("B", seed=seed, steps=40))
+        assert stats["samples"] == 41 and stats["updates"] == 82
+        loss_frozen, loss_adapted = _mode2_loss(frozen, held_out_b), _mode2_loss(adapted, held_out_b)
+        disc_frozen, disc_adapted = _mean_discrepancy(frozen_hook, held_out_b), _mean_discrepancy(hook, held_out_b)
+        # measured: loss 1.63 -> 1.40 (-14 %), discrepancy 1.70 -> 1.47 (-13 %)
+        assert loss_adapted < 0.92 * loss_frozen
+        assert disc_adapted < 0.92 * disc_frozen
+        # and domain A is not wrecked (measured +2 %)
+        held_out_a = _probe(2, seed=100, domain="A")
+        assert _mode2_loss(adapted, held_out_a) < 1.1 * _mode2_loss(frozen, held_out_a)
+
+    def test_bounded_harm_on_garbage_streams(self, policy_a):
+        """Acceptance 5: after 34 updates at a 10x stressed lr (1e-2) on each garbage camera stream
+        (blank, uniform noise, frozen frames), with the default safety (adapters bounded at 10 % of each
+        weight's norm), the mode-I actions stay within 0.2 (max) / 0.05 (mean) of the frozen policy's
+        (actions in [-1, 1]) and nothing becomes non-finite. ``reset()`` between streams."""
+        policy = copy.deepcopy(policy_a)
+        probe = _probe(2, seed=100, domain="A").exclude("action")
+
+        def act():
+            return policy.act(probe.clone(), generator=torch.Generator().manual_seed(5))["action"]
+
+        before = act()
+        hook = _hook(policy, lr=1e-2, log_interval=0, buffer={"sample_every": 4})
+        for garbage in ("blank", "noise", "frozen"):
+            hook.reset()
+            assert torch.equal(act(), before)
+            for seed in (300, 301):
+                stats = hook.observe(square_rollout("A", seed=seed, steps=32, pixels_mode=garbage))
+            assert stats["updates"] + stats["skipped_outlier"] + stats["skipped_nonfinite"] == 2 * stats["samples"] == 34
+            assert stats["clamped"] > 0, garbage  # the bound did engage
+            after = act()
+            assert torch.isfinite(after).all() and all(torch.isfinite(p).all() for p in policy.parameters())
+            deviation = (after - before).abs()
+            assert float(deviation.max()) <= 0.2 and float(deviation.mean()) <= 0.05, (garbage, deviation.max())
+
+
+class _Recorder:
+    """A duck-typed torchrl logger: the Trainer only calls ``log_scalar``."""
+
+    def __init__(self):
+        self.scalars = []
+
+    def log_scalar(self, name, value, step=None):
+        self.scalars.append((name, float(value), step))
+
+
+def test_hook_in_a_torchrl_trainer_with_a_collector():
+    """Acceptance 3: Collector -> Trainer -> AdaOLHook stages, no warnings (pytest: errors), 2 updates per batch."""
+    from torchrl.collectors import Collector  # already imported by awp_rl.collectors.adaol (its import-time warning)
+
+    policy = _square_policy()
+    hook = _hook(policy, buffer={})  # sample points = the actor's plans
+    actor = make_chunk_actor(policy, n_action_steps=8)  # one plan per 8-step batch
+    collector = Collector(make_square_env(seed=1, max_steps=100), actor, frames_per_batch=8, total_frames=32,
+                          auto_register_policy_transforms=False)
+    assert collector.policy is actor  # the collector acts with the adapted weights
+    events = []
+    for name in ("ingest", "next_sample", "log_batch"):
+        method = getattr(hook, name)
+        setattr(hook, name, lambda *a, _m=method, _n=name, **k: (events.append(_n), _m(*a, **k))[1])
+    step = hook.stepper.step
+    hook.stepper.step = lambda trainer, sub: (events.append("step"), step(trainer, sub))[1]
+    logger = _Recorder()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        trainer = make_adaol_trainer(collector, hook, total_frames=32, logger=logger)
+        trainer.train()
+    per_batch = ["ingest", "next_sample", "step", "next_sample", "step", "next_sample", "log_batch"]
+    assert events == per_batch * 4
+    assert trainer._log_dict["adaol/updates"] == [2.0, 4.0, 6.0, 8.0]
+    assert hook.counters["samples"] == 4 and hook.counters["measurements"] == 4
+    logged = {name for name, _, _ in logger.scalars}
+    assert {"adaol/updates", "adaol/discrepancy", "loss_world_model"} <= logged

@@ -25,6 +25,7 @@ at or above :data:`~awp_rl.envs.pusht_expert.DEMO_SEED_OFFSET` and any seed of `
 from __future__ import annotations
 
 import contextlib
+import copy
 import functools
 import math
 import time
@@ -45,6 +46,9 @@ __all__ = [
     "EvalResult",
     "Method",
     "SuiteRow",
+    "random_method",
+    "adaol_method",
+    "protocol_to_eval_result",
     "EvalSeeds",
     "RandomActor",
     "check_eval_seeds",
@@ -495,6 +499,59 @@ def random_method(name: str = "random", seed: int = 0) -> Method:
         kwargs.pop("n_action_steps", None)
         kwargs.pop("num_steps", None)
         return evaluate_random(env_factory, seeds, max_steps, num_envs=num_envs, seed=seed, **kwargs)
+
+    return Method(name, evaluate=evaluate)
+
+
+def protocol_to_eval_result(protocol_result, wall_time_s: float | None = None, **info) -> EvalResult:
+    """An AdaOL :class:`~awp_rl.collectors.protocol.ProtocolResult` as an :class:`EvalResult`.
+
+    Every trial (adapting and frozen) is an episode, as the paper reports the success over all 30
+    trials; ``info`` keeps the per-trial records (``info["trials"]``, what
+    :func:`awp_rl.results.plot_adaol_trials` reads) and the per-phase summary."""
+    trials = list(protocol_result.trials)
+    episodes = [EpisodeRecord(seed=int(t.seed), max_reward=float(t.score), success=bool(t.success), steps=int(t.steps),
+                              total_reward=float(t.total_reward), score=float(t.score)) for t in trials]
+    if wall_time_s is None:
+        wall_time_s = sum(float(t.wall_time_s) for t in trials)
+    meta = {k: v for k, v in protocol_result.info.items() if k != "trials"}
+    return EvalResult.from_episodes(episodes, wall_time_s, protocol=meta, summary=protocol_result.summary(),
+                                    trials=protocol_result.records, **info)
+
+
+def adaol_method(policy, name: str = "AWP(ol)", *, adapt_trials: int | None = None, copy_policy: bool = True,
+                 **protocol_kwargs) -> Method:
+    """AWP(ol): the AdaOL protocol (``awp_rl.collectors.protocol.run_adaol_protocol``) as a suite row.
+
+    In each domain the protocol starts from the pre-trained weights: with ``copy_policy`` (default)
+    it adapts a deep copy, so ``policy`` itself (and the rows evaluated after this one) stays
+    untouched. The suite's seeds are the trials; the first ``adapt_trials`` (default: half, the
+    paper's 15 of 30) adapt online, the rest run frozen; the score and success rate are over all.
+
+    Args:
+        policy: the pre-trained :class:`~awp_rl.modules.AdaWorldPolicy`.
+        name: row label.
+        adapt_trials: adapting trials per domain.
+        copy_policy: adapt a copy (``False``: adapt ``policy`` in place; its LoRA state then changes).
+        **protocol_kwargs: passed to ``run_adaol_protocol`` (``hook_kwargs``, ``actor_seed`` ...).
+    """
+    if not _is_awp(policy):
+        raise TypeError(f"adaol_method needs an AdaWorldPolicy, got {type(policy).__name__}")
+
+    def evaluate(env_factory, seeds, *, n_action_steps, max_steps, num_steps=None, success_key="is_success",
+                 method=name, domain=None, demo_seeds=None, **_ignored):
+        from awp_rl.collectors.protocol import run_adaol_protocol
+
+        seeds = check_eval_seeds(seeds, demo_seeds)
+        n_adapt = len(seeds) // 2 if adapt_trials is None else int(adapt_trials)
+        target = copy.deepcopy(policy) if copy_policy else policy
+        start = time.perf_counter()
+        out = run_adaol_protocol(target, env_factory, trials=len(seeds), adapt_trials=n_adapt, seeds=seeds,
+                                 n_action_steps=int(n_action_steps), max_steps=int(max_steps), num_steps=num_steps,
+                                 success_key=success_key, domain=domain, **protocol_kwargs)
+        return protocol_to_eval_result(out, time.perf_counter() - start, method=method, domain=domain,
+                                       n_action_steps=int(n_action_steps), max_steps=int(max_steps),
+                                       num_steps=int(num_steps or policy.num_steps), adapt_trials=n_adapt)
 
     return Method(name, evaluate=evaluate)
 

@@ -1,4 +1,5 @@
 """Evaluation harness: scores, seeds, batched envs, suites."""
+import importlib.util
 import json
 
 import pytest
@@ -174,3 +175,28 @@ def test_imagination_rollout_pairs_real_and_imagined_frames():
     assert torch.equal(torch.stack(real[:h.future_frames]), window["next", "pixels"][0])
     warm = imagination_rollout(policy, _pixel_env, 4, warmup_steps=h.horizon, num_steps=2)
     assert not torch.equal(warm["pixels"], window["pixels"])  # the warm-up chunk moved the scene on
+
+
+def test_adaol_rows_come_from_the_protocol_and_leave_the_policy_untouched(tmp_path):
+    pytest.importorskip("awp_rl.collectors.protocol")
+    from awp_rl.evaluation import adaol_method
+    from awp_rl.modules.lora import has_lora
+    from awp_rl.results import plot_adaol_trials, write_results
+
+    policy = _tiny_policy()
+    before = {k: v.clone() for k, v in policy.state_dict().items()}
+    ol = adaol_method(policy, hook_kwargs={"lr": 1e-3, "lora": {"rank": 2, "layers": 1}})
+    rows = evaluate_suite({"AWP(ol)": ol, "AWP": policy}, pusht_domains(shifts=(), image_size=32, history=2),
+                          [2, 3], n_action_steps=8, max_steps=8, include_random=False, progress=False)
+    ol_row, awp_row = rows
+    assert (ol_row.method, awp_row.method) == ("AWP(ol)", "AWP")
+    trials = ol_row.result.info["trials"]
+    assert [(t["trial"], t["seed"], t["adapt"]) for t in trials] == [(1, 2, True), (2, 3, False)]
+    assert trials[0]["updates"] > 0 and trials[1]["updates"] == 0
+    assert [e.seed for e in ol_row.result.episodes] == [2, 3] and 0.0 <= ol_row.result.score <= 1.0
+    assert not has_lora(policy)  # the protocol adapted a copy
+    assert all(torch.equal(v, before[k]) for k, v in policy.state_dict().items())
+    paths = write_results(rows, tmp_path)
+    assert "AdaOL (AWP(ol) vs AWP" in paths["md"].read_text()
+    if importlib.util.find_spec("matplotlib") is not None:
+        assert plot_adaol_trials({"original": trials}, tmp_path / "adaol.png").stat().st_size > 1000

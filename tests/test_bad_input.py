@@ -116,12 +116,7 @@ def test_wrong_dtype(policy, key, value, expected):
             _entry_points(policy)[entry](td.clone())
 
 
-_DOUBLE_XFAIL = pytest.mark.xfail(strict=True, reason=(
-    "policy.py _seq/_frames accept any floating dtype and pass float64 on, which fails inside a Linear "
-    "('mat1 and mat2 must have the same dtype'); cast to the model dtype or name the key"))
-
-
-@pytest.mark.parametrize("key", [pytest.param(k, marks=_DOUBLE_XFAIL) for k in ("state", "force", "pixels")])
+@pytest.mark.parametrize("key", ["state", "force", "pixels"])
 def test_float64_input_is_converted_or_named(policy, key):
     td = _td()
     td[key] = td[key].double() / (255 if key == "pixels" else 1)
@@ -133,9 +128,6 @@ def test_float64_input_is_converted_or_named(policy, key):
         assert out["action"].dtype == torch.float32
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "policy.py encode stacks the views' latents without a check: views of different image sizes give "
-    "torch.stack's 'stack expects each tensor to be equal size' instead of an error naming the views"))
 def test_views_of_different_sizes_are_named(policy):
     td = _td()
     td["pixels_wrist"] = torch.zeros(B, 2, 3, 64, 64, dtype=torch.uint8)
@@ -143,9 +135,6 @@ def test_views_of_different_sizes_are_named(policy):
         policy.act(td)
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "policy.py encode lets the tokenizer's error through ('image size 30x30 must be divisible by 8'), "
-    "which does not say which key held the frames"))
 def test_image_size_error_names_the_key(policy):
     td = _td()
     td["pixels"] = torch.zeros(B, 2, 3, 30, 30, dtype=torch.uint8)

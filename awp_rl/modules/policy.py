@@ -276,6 +276,7 @@ class AdaWorldPolicy(TensorDictModuleBase):
             x = x.unsqueeze(1)
         if x.dim() != 3 or x.shape[1] < steps or (feat is not None and x.shape[2] != feat):
             raise _shape_error(key, x.shape, f"[B, {steps}, {feat if feat is not None else 'F'}] ({what})")
+        x = x.to(self._dtype())  # e.g. float64 from numpy: compute in the model's dtype
         return x[:, -steps:] if what.startswith("history") else x[:, :steps]
 
     def _frames(self, td, key, steps: int, batch: int, history: bool) -> torch.Tensor:
@@ -287,6 +288,8 @@ class AdaWorldPolicy(TensorDictModuleBase):
             raise _shape_error(key, x.shape, f"[B, {steps}, 3, H, W] ({'history' if history else 'future'} frames)")
         if x.dtype != torch.uint8 and not x.is_floating_point():
             raise TypeError(f"key {key!r}: expected uint8 or float pixels, got {x.dtype}")
+        if x.is_floating_point():
+            x = x.float()
         return x[:, -steps:] if history else x[:, :steps]
 
     def _text(self, text: torch.Tensor, key) -> torch.Tensor:
@@ -306,15 +309,25 @@ class AdaWorldPolicy(TensorDictModuleBase):
         """Latents of the history frames (or of the future frames under ``("next", view)``): [B, V, T, C, h, w]."""
         batch = batch if batch is not None else max(1, td.batch_size.numel())
         h = self.horizons
-        lat = []
+        lat, shapes = [], {}
         for view in (keys or self.keys).views:
             key = ("next", view) if future else view
             frames = self._frames(td, key, h.future_frames if future else h.history, batch, history=not future)
-            lat.append(self.tokenizer.encode(frames.to(self._device())))
+            try:
+                z = self.tokenizer.encode(frames.to(self._device()))
+            except ValueError as err:
+                raise ValueError(f"key {key!r} (frames {tuple(frames.shape)}): {err}") from err
+            lat.append(z)
+            shapes[key] = tuple(frames.shape[-2:])
+        if len(set(shapes.values())) > 1:
+            raise ValueError(f"all views must have the same image size, got {shapes}")
         return torch.stack(lat, dim=1)
 
     def _device(self) -> torch.device:
         return next(self.parameters()).device
+
+    def _dtype(self) -> torch.dtype:
+        return next(p.dtype for p in self.parameters() if p.is_floating_point())
 
     def prepare(self, td: TensorDictBase, *, future: bool = False, action: bool = False,
                 keys: AWPKeys | None = None) -> Prepared:

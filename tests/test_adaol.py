@@ -475,3 +475,13 @@ def test_hook_in_a_torchrl_trainer_with_a_collector():
     assert hook.counters["samples"] == 4 and hook.counters["measurements"] == 4
     logged = {name for name, _, _ in logger.scalars}
     assert {"adaol/updates", "adaol/discrepancy", "loss_world_model"} <= logged
+
+
+def test_end_episode_flushes_the_last_transitions():
+    """A trial stopped by a step limit (no done): its waiting plans become padded transitions."""
+    policy = _square_policy()
+    hook = _hook(policy)
+    roll = square_rollout(seed=3, steps=12, max_steps=40)  # centres 0, 8; only 0 has its 8 steps
+    assert hook.observe(roll)["samples"] == 1
+    stats = hook.end_episode()
+    assert stats["samples"] == 2 and stats["updates"] == 4 and hook.buffer.pending == 0

@@ -205,10 +205,20 @@ class AdaOLHook(TrainerHookBase):
     # -- data in ------------------------------------------------------------------------------
     def ingest(self, batch: TensorDictBase) -> TensorDictBase:
         """``batch_process`` stage: store the steps, queue the transitions that became ready."""
-        for window in self.buffer.extend(batch):
+        self._enqueue(self.buffer.extend(batch))
+        return batch
+
+    def _enqueue(self, windows: list[TensorDictBase]) -> None:
+        for window in windows:
             self.counters["samples"] += 1
             self._queue.append([window, 0 if self.frozen else self.updates_per_sample, False])
-        return batch
+
+    def end_episode(self) -> dict[str, Any]:
+        """The current episode is over (a trial hit its step limit): adapt on its last, padded transitions."""
+        self._enqueue(self.buffer.end_episode())
+        while (sample := self.next_sample()) is not None:
+            self.update(sample)
+        return self.log_batch()
 
     def next_sample(self, batch: TensorDictBase | None = None) -> TensorDictBase | None:
         """``process_optim_batch`` stage: the next transition to update on (None: nothing left)."""

@@ -183,6 +183,14 @@ class OnlineTransitionBuffer:
                 p.position = int(positions[p.step - first])
         return self._ready()
 
+    def end_episode(self) -> list[TensorDictBase]:
+        """Declare the episode being written finished (e.g. a trial stopped at its step limit without
+        ``done``): its waiting sample points become (padded) windows, returned here."""
+        if not self._episode_done:
+            self._episode_done = True
+            self._ended.add(self.episode)
+        return self._ready() if self.steps else []
+
     def _is_point(self, rel: int, counter: int | None) -> bool:
         if self.sample_every is not None:
             return rel % self.sample_every == 0

@@ -1,0 +1,96 @@
+"""The AdaOL evaluation protocol: reset, adapting then frozen trials, per-trial records, tables, JSON."""
+import json
+
+import pytest
+import torch
+
+from awp_rl.collectors.protocol import ProtocolResult, run_adaol_protocol
+from awp_rl.modules import AdaWorldPolicy, PixelPatchTokenizer
+from awp_rl.modules.lora import lora_parameters
+
+from test_adaol import _square_policy, make_square_env
+
+
+@pytest.fixture(autouse=True)
+def _one_thread():
+    """One intra-op thread: on a shared 2-core machine more threads only contend (tiny ops)."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def _pusht_factory(seed):
+    from awp_rl.envs import make_pusht_env
+
+    return make_pusht_env(image_size=32, history=2, seed=seed, shift="light", max_steps=300)
+
+
+HOOK = {"lr": 1e-3, "lora": {"rank": 2, "layers": 1}}
+
+
+def test_pusht_end_to_end_phases_and_tables(tmp_path):
+    """Acceptance 4: a tiny policy on shifted PushT, 4 trials (2 adapt, 2 frozen), the per-phase table."""
+    torch.manual_seed(0)
+    policy = AdaWorldPolicy.from_preset("tiny", tokenizer=PixelPatchTokenizer(8), num_steps=2)
+    with torch.no_grad():  # off adaLN-Zero (zero gates would give the adapters zero gradients), as if trained
+        for p in policy.parameters():
+            p.add_(0.05 * torch.randn_like(p))
+    snapshots = []
+
+    def progress(record):
+        snapshots.append([p.detach().clone() for p in lora_parameters(policy)])
+
+    result = run_adaol_protocol(policy, _pusht_factory, trials=4, adapt_trials=2, seeds=[10, 11, 12, 13],
+                                n_action_steps=4, max_steps=16, hook_kwargs=HOOK, progress=progress,
+                                task="pusht", domain="light")
+    trials = result.trials
+    assert [t.phase for t in trials] == ["adapt", "adapt", "frozen", "frozen"]
+    assert [t.seed for t in trials] == [10, 11, 12, 13] and [t.trial for t in trials] == [1, 2, 3, 4]
+    for t in trials:
+        assert t.steps == 16 and 0.0 <= t.score <= 1.0 and isinstance(t.success, bool)
+        assert t.transitions == 4  # plans at steps 0, 4, 8, 12 (the last ones padded at the step limit)
+        assert t.discrepancy is not None and t.discrepancy > 0
+        assert t.updates == (2 * t.transitions if t.adapt else 0)
+    # adapting trials moved the adapters; frozen trials left them where trial 2 left them
+    assert not all(torch.equal(a, b) for a, b in zip(snapshots[0], snapshots[1]))
+    assert all(torch.equal(a, b) for a, b in zip(snapshots[1], snapshots[3]))
+    summary = result.summary()
+    assert set(summary) == {"adapt", "frozen", "overall"}
+    assert summary["adapt"]["updates"] == 16 and summary["frozen"]["updates"] == 0 and summary["overall"]["trials"] == 4
+    assert summary["overall"]["score"] == pytest.approx(sum(t.score for t in trials) / 4)
+    table = result.markdown(per_trial=True)
+    assert "| phase | trials | success | score |" in table and "| adapt | 2 |" in table and "| frozen | 2 |" in table
+    rows = [line for line in table.splitlines() if line.startswith("| ")]
+    assert len(rows) == (1 + 3) + (1 + 4)  # header + 3 phases, header + 4 trials
+    path = result.to_json(tmp_path / "adaol" / "pusht_light.json")
+    assert not list(path.parent.glob("*.tmp"))
+    data = json.loads(path.read_text())
+    assert data["info"]["domain"] == "light" and data["info"]["counters"]["updates"] == 16
+    assert ProtocolResult.from_json(path).records == result.records
+
+
+def test_reset_to_pretrained_makes_runs_repeatable():
+    """Any env with reward and is_success works; each run starts from the pre-trained adapters, so two
+    runs with the same hook give the same records although the first one moved the adapters."""
+    from awp_rl.collectors.adaol import AdaOLHook
+
+    policy = _square_policy()
+    hook = AdaOLHook(policy, **HOOK)
+    pretrained = [p.detach().clone() for p in lora_parameters(policy)]
+    kwargs = dict(trials=3, adapt_trials=2, seeds=[3, 4, 5], n_action_steps=8, max_steps=24, hook=hook)
+    first = run_adaol_protocol(policy, lambda s: make_square_env("B", seed=s, max_steps=100), **kwargs)
+    assert not all(torch.equal(a, b) for a, b in zip(lora_parameters(policy), pretrained))
+    second = run_adaol_protocol(policy, lambda s: make_square_env("B", seed=s, max_steps=100), **kwargs)
+    assert second.records == [dict(r, wall_time_s=s["wall_time_s"]) for r, s in zip(first.records, second.records)]
+    assert [t.updates for t in first.trials] == [2 * first.trials[0].transitions, 2 * first.trials[1].transitions, 0]
+    assert all(t.transitions >= 1 for t in first.trials)
+
+
+def test_rejects_bad_arguments():
+    policy = _square_policy()
+    factory = lambda s: make_square_env(seed=s)  # noqa: E731
+    with pytest.raises(ValueError, match="adapt_trials"):
+        run_adaol_protocol(policy, factory, trials=2, adapt_trials=3, n_action_steps=4)
+    with pytest.raises(ValueError, match="seeds"):
+        run_adaol_protocol(policy, factory, trials=2, adapt_trials=1, seeds=[1], n_action_steps=4)

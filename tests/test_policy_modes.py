@@ -169,7 +169,10 @@ def test_mode_one_ignores_the_future(fusion):
     assert _differs(a, policy.act(hist.exclude("action"), generator=_gen())["action"])
 
 
-@pytest.mark.parametrize("fusion", ["mmsa", "concat"])
+@pytest.mark.parametrize("fusion", ["mmsa", "concat", pytest.param("cross_attention", marks=pytest.mark.xfail(
+    strict=True, reason="fusion.py cross_attention: the world model attends only to itself and the force stream only "
+                        "to itself + the world model, so no stream that mode II generates sees the action tokens: "
+                        "the imagined future is the same for every action"))])
 def test_mode_two_reads_the_given_action(fusion):
     """In mode II the action chunk is an input: another action gives another imagined future."""
     policy = _make_policy(fusion=fusion)

@@ -106,14 +106,7 @@ def test_in_keys_are_exactly_what_act_reads(fusion):
             policy.act(td.exclude(key))
 
 
-_NO_ACTION_XFAIL = pytest.mark.xfail(strict=True, reason=(
-    "policy.py: without an action expert out_keys is always [('next','latents_imagined')] (also for a "
-    "force-only policy) and forward() runs act(), which raises; forward should imagine and out_keys list "
-    "the imagined keys it writes"))
-
-
-@pytest.mark.parametrize("subset", [pytest.param(s, marks=() if s[1] else _NO_ACTION_XFAIL) for s in SUBSETS],
-                         ids=_subset_id)
+@pytest.mark.parametrize("subset", SUBSETS, ids=_subset_id)
 def test_forward_writes_the_out_keys(subset):
     policy = _make_policy(*subset, randomise=False, num_steps=2)
     out = policy(_make_td().exclude("action") if subset[1] else _make_td())
@@ -169,10 +162,7 @@ def test_mode_one_ignores_the_future(fusion):
     assert _differs(a, policy.act(hist.exclude("action"), generator=_gen())["action"])
 
 
-@pytest.mark.parametrize("fusion", ["mmsa", "concat", pytest.param("cross_attention", marks=pytest.mark.xfail(
-    strict=True, reason="fusion.py cross_attention: the world model attends only to itself and the force stream only "
-                        "to itself + the world model, so no stream that mode II generates sees the action tokens: "
-                        "the imagined future is the same for every action"))])
+@pytest.mark.parametrize("fusion", ["mmsa", "concat", "cross_attention"])
 def test_mode_two_reads_the_given_action(fusion):
     """In mode II the action chunk is an input: another action gives another imagined future."""
     policy = _make_policy(fusion=fusion)
@@ -247,16 +237,26 @@ def test_force_history_reaches_the_action(fusion):
     assert _differs(a, _action_with_force(policy, td, 3.0))
 
 
-def test_cross_attention_is_one_way():
-    """Under cross_attention the streams attend to themselves and to the world model only: the force
-    history no longer reaches the action, the observation history still does."""
+@pytest.mark.parametrize("mode", ["act", "imagine"])
+def test_cross_attention_reaches_conditions_not_targets(mode):
+    """Under cross_attention a stream attends to its own tokens and to the other streams' known
+    tokens only: conditions reach every stream (the force history the action in mode I, the action
+    the imagined future in mode II), but no stream sees another stream's targets."""
+    from awp_rl.modules.fusion import attention_mask
+
     policy = _make_policy(fusion="cross_attention")
-    td = _make_td()
-    a = _action_with_force(policy, td, 1.0)
-    torch.testing.assert_close(a, _action_with_force(policy, td, 3.0), atol=1e-6, rtol=0)
-    hist = td.clone()
-    hist["pixels"] = 255 - hist["pixels"]
-    assert _differs(a, policy.act(hist.exclude("action"), generator=_gen())["action"])
+    p = policy.prepare(_make_td(), action=True)
+    flow = policy.flow(p, mode)
+    names, sts, _, _ = policy._tokens(flow, torch.full((B,), 0.5), p.state, None)
+    mask = attention_mask(sts, "cross_attention")[0, 0]  # [N, N]
+    owner = torch.cat([torch.full((s.tokens.shape[1],), i) for i, s in enumerate(sts)])
+    known = torch.cat([s.known[0] for s in sts]).bool()
+    same = owner[:, None] == owner[None, :]
+    assert torch.equal(mask, same | known[None, :])
+    assert (~known).any() and known.any()
+    assert not mask[~same & ~known[None, :]].any()  # another stream's targets: never
+    a = _action_with_force(policy, _make_td(), 1.0)
+    assert _differs(a, _action_with_force(policy, _make_td(), 3.0))  # the force history reaches the action
 
 
 def test_fusions_build_different_models():

@@ -3,8 +3,10 @@
 - ``mmsa`` (default): multi-modal self-attention. Each stream computes its own q, k, v (its own
   norms, projections, RoPE); the streams' q, k, v are concatenated token-wise, ONE attention runs,
   and each stream takes its slice back to its own output projection, cross-attention and MLP.
-- ``cross_attention``: the primary stream (the world model) attends only to itself; every other
-  stream attends to its own tokens and to the primary stream's tokens (one-way conditioning).
+- ``cross_attention``: each stream attends to its own tokens and, across streams, only to the other
+  streams' known (condition) tokens: conditioning flows into every stream (history into the action
+  chunk in mode I, the given action into the imagined future in mode II), but the streams' targets
+  are generated without seeing each other -- no joint attention over the generated tokens.
 - ``concat``: all tokens share ONE set of blocks (the primary stream's): features are forced into a
   shared space; the other streams keep only their embedders and final layers.
 
@@ -34,13 +36,12 @@ def attention_mask(streams: Sequence[StreamTokens], fusion: str, known_only: boo
     device = streams[0].tokens.device
     sizes = [s.tokens.shape[1] for s in streams]
     allowed = None
+    known = torch.cat([s.known for s in streams], dim=1).bool()  # [B, N]
     if fusion == "cross_attention":
         owner = torch.cat([torch.full((n,), i, device=device) for i, n in enumerate(sizes)])
-        same = owner[:, None] == owner[None, :]
-        to_primary = (owner[:, None] != 0) & (owner[None, :] == 0)
-        allowed = (same | to_primary)[None, None]  # [1, 1, N, N]
+        same = owner[:, None] == owner[None, :]  # [N, N]
+        allowed = (same[None] | known[:, None, :])[:, None]  # [B, 1, N, N]: own tokens, others' conditions
     if known_only:
-        known = torch.cat([s.known for s in streams], dim=1)  # [B, N]
         # a known query sees known keys only; a target query sees everything
         k_mask = (~known[:, :, None]) | known[:, None, :]  # [B, N, N]
         k_mask = k_mask[:, None]
@@ -48,13 +49,14 @@ def attention_mask(streams: Sequence[StreamTokens], fusion: str, known_only: boo
     return allowed
 
 
-def owner_mask(q_owner: torch.Tensor, k_owner: torch.Tensor, fusion: str) -> torch.Tensor | None:
-    """Attention mask ``[1, 1, Nq, Nk]`` from the stream index of each query and key token (0 = primary)."""
+def owner_mask(q_owner: torch.Tensor, k_owner: torch.Tensor, fusion: str,
+               k_known: torch.Tensor) -> torch.Tensor | None:
+    """Attention mask ``[1, 1, Nq, Nk]`` from the stream index of each query and key token and
+    whether each key is a known token (the same for the whole batch)."""
     if fusion != "cross_attention":
         return None
     same = q_owner[:, None] == k_owner[None, :]
-    to_primary = (q_owner[:, None] != 0) & (k_owner[None, :] == 0)
-    return (same | to_primary)[None, None]
+    return (same | k_known.bool()[None, :])[None, None]
 
 
 def group_index(st: StreamTokens, known: bool) -> torch.Tensor:

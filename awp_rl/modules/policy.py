@@ -167,7 +167,11 @@ class AdaWorldPolicy(TensorDictModuleBase):
                                              for n in self.concat_heads})
             self.streams = nn.ModuleDict({self.primary: streams[self.primary]})
         self.in_keys = self._in_keys()
-        self.out_keys = [self.keys.action] if "action" in streams else [self.keys.imagined_latents]
+        if self.has("action"):
+            self.out_keys = [self.keys.action]
+        else:  # no action expert: the policy imagines
+            self.out_keys = ([self.keys.imagined_latents] if self.has("world_model") else []) + (
+                [self.keys.imagined_force] if self.has("force") else [])
 
     # -- construction --------------------------------------------------------------------------
     @classmethod
@@ -477,14 +481,15 @@ class AdaWorldPolicy(TensorDictModuleBase):
         known_sts = [select_groups(sts[i], known_idx[i]) for i in with_known]
         # stream index of every token (0 = primary) for the cross-attention rule
         k_own = torch.cat([torch.full((st.tokens.shape[1],), i) for i, st in zip(with_known, known_sts)])
-        cache = run_blocks([block_lists[i] for i in with_known], known_sts, owner_mask(k_own, k_own, fusion),
-                           return_kv=True)[1]
+        cache = run_blocks([block_lists[i] for i in with_known], known_sts,
+                           owner_mask(k_own, k_own, fusion, torch.ones_like(k_own)), return_kv=True)[1]
 
         def velocity(f: Flow, t: torch.Tensor) -> dict[str, torch.Tensor]:
             names_t, sts_t, own_t, _ = self._tokens(f, t, state, text)
             tgt = [select_groups(sts_t[i], target_idx[i]) for i in active]
             q_own = torch.cat([torch.full((s.tokens.shape[1],), i) for i, s in zip(active, tgt)])
-            mask = owner_mask(q_own, torch.cat([k_own, q_own]), fusion)
+            mask = owner_mask(q_own, torch.cat([k_own, q_own]), fusion,
+                              torch.cat([torch.ones_like(k_own), torch.zeros_like(q_own)]))
             outs_t = run_blocks([block_lists[i] for i in active], tgt, mask, past_kv=cache)
             outs = [torch.zeros_like(s.tokens) for s in sts_t]  # known groups: velocity unused
             for i, o in zip(active, outs_t):
@@ -531,8 +536,8 @@ class AdaWorldPolicy(TensorDictModuleBase):
         return td
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        """A policy in an env loop: mode I (``act``)."""
-        return self.act(tensordict)
+        """A policy in an env loop: mode I (``act``); without an action expert, mode II (``imagine``)."""
+        return self.act(tensordict) if self.has("action") else self.imagine(tensordict)
 
     def parameter_counts(self) -> dict[str, int]:
         """Parameters per stream (and the tokenizer), counted without touching storage (meta-safe)."""

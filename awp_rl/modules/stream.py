@@ -129,13 +129,18 @@ class SequenceStreamNet(StreamNet):
     """A stream over a 1-D token sequence ``x`` [B, N, F] (one token per action or force step).
 
     Each token carries its mask bit as an extra input feature and its own flow time; 1-D RoPE over
-    the sequence index.
+    the sequence index, plus a learned absolute position embedding: RoPE alone gives relative
+    positions only, and the tokens of an action chunk start as i.i.d. noise, so without it the
+    stream can hardly tell step 0 from step 7 (an action-only tiny model overfitting 4 chunks:
+    RMSE 0.59 without, 0.11 with).
     """
 
     def __init__(self, cfg: StreamConfig) -> None:
         super().__init__(cfg)
         self.x_embedder = nn.Linear(cfg.in_channels + 1, cfg.dim, bias=False)
+        self.pos_embed = nn.Parameter(torch.zeros(cfg.max_len, cfg.dim))  # [max_len, D]
         self.initialize_weights()
+        nn.init.normal_(self.pos_embed, std=0.02)
 
     def embed(self, x, mask, t, state=None, text=None) -> StreamTokens:
         b, n, f = x.shape
@@ -145,6 +150,7 @@ class SequenceStreamNet(StreamNet):
             raise ValueError(f"{type(self).__name__}: sequence of {n} tokens exceeds max_len={self.cfg.max_len}")
         known = mask.bool()
         tokens = self.x_embedder(torch.cat([x, known.unsqueeze(-1).to(x.dtype)], dim=-1))  # [B, N, F+1] -> [B, N, D]
+        tokens = tokens + self.pos_embed[:n].to(tokens.dtype)
         context, pooled = self._text(text)
         emb, adaln_lora = self.conditioning(t, state, pooled)
         rope = rope_1d(n, self.cfg.head_dim, device=x.device)

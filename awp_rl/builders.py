@@ -36,8 +36,11 @@ Config fields read here (``recipes/pusht/config.yaml`` documents each one):
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
+
+# mujoco fixes its GL backend when first imported, and `import torchrl.envs` imports it: headless
+# EGL must be chosen before that (the contact task renders offscreen)
+os.environ.setdefault("MUJOCO_GL", "egl")
 from functools import partial
 from pathlib import Path
 from typing import Any, Callable, Mapping
@@ -50,7 +53,8 @@ from awp_rl.modules.config import Horizons, StreamConfig, preset
 __all__ = [
     "TASKS", "as_config", "task_dims", "make_env", "make_env_factory", "make_expert", "make_dataset",
     "make_normalizers", "make_sampler", "make_tokenizer", "make_policy", "make_loss", "make_optimizer",
-    "make_scheduler", "ConstantThenLinear", "config_to_json", "output_dir",
+    "make_scheduler", "ConstantThenLinear", "make_trainer", "make_trained_tokenizer", "make_domains", "eval_seeds",
+    "make_methods", "run_evaluation", "write_report", "output_dir", "run_recipe",
 ]
 
 TASKS = ("pusht", "contact")
@@ -112,6 +116,8 @@ def task_dims(cfg: Any) -> dict[str, Any]:
     cfg = as_config(cfg)
     name = _task(cfg)
     info = dict(_TASK_INFO[name])
+    if name == "pusht" and _get(cfg, "env.block_pose_in_state", False):
+        info["state_dim"] = 5  # agent xy + block x, y, angle (privileged state)
     if name == "contact":
         cams = tuple(_get(cfg, "env.cameras", ("static", "wrist")))
         unknown = [c for c in cams if c not in _CONTACT_CAMERA_KEYS]
@@ -126,9 +132,12 @@ def _env_kwargs(cfg: DictConfig) -> dict[str, Any]:
     """JSON-serialisable keyword arguments of the task's env factory (saved with a dataset)."""
     name = _task(cfg)
     if name == "pusht":
-        return {"image_size": int(_get(cfg, "env.image_size", 96)),
-                "obs_keys": list(_get(cfg, "env.obs_keys", ["pixels", "state"])),
-                "max_steps": int(_get(cfg, "env.max_steps", 300))}
+        kwargs = {"image_size": int(_get(cfg, "env.image_size", 96)),
+                  "obs_keys": list(_get(cfg, "env.obs_keys", ["pixels", "state"])),
+                  "max_steps": int(_get(cfg, "env.max_steps", 300))}
+        if _get(cfg, "env.block_pose_in_state", False):
+            kwargs["block_pose_in_state"] = True
+        return kwargs
     return {"image_size": int(_get(cfg, "env.image_size", 64)),
             "cameras": list(_get(cfg, "env.cameras", ["static", "wrist"])),
             "max_steps": int(_get(cfg, "env.max_steps", 200))}
@@ -138,8 +147,17 @@ def _build_env(task: str, history: int = 1, seed: int | None = None, shift: Any 
     if task == "pusht":
         from awp_rl.envs.pusht import make_pusht_env
 
-        kwargs["obs_keys"] = tuple(kwargs.get("obs_keys", ("pixels", "state")))
-        return make_pusht_env(history=history, seed=seed, shift=shift, **kwargs)
+        block_in_state = kwargs.pop("block_pose_in_state", False)
+        obs_keys = tuple(kwargs.get("obs_keys", ("pixels", "state")))
+        if block_in_state and "block_pose" not in obs_keys:
+            obs_keys += ("block_pose",)
+        kwargs["obs_keys"] = obs_keys
+        env = make_pusht_env(history=history, seed=seed, shift=shift, **kwargs)
+        if block_in_state:  # privileged: state = [agent x, y, block x, y, angle]
+            from torchrl.envs import CatTensors
+
+            env.append_transform(CatTensors(["state", "block_pose"], "state", del_keys=True, sort=False))
+        return env
     from awp_rl.envs.contact import make_contact_env
     from torchrl.envs import StepCounter, TransformedEnv
 
@@ -264,6 +282,36 @@ def make_tokenizer(cfg: Any):
     cfg = as_config(cfg)
     tok = _plain(_get(cfg, "tokenizer", {"kind": "pixel_patch", "patch": 8}))
     return _make({k: v for k, v in tok.items() if k != "train"})
+
+
+def make_trained_tokenizer(cfg: Any, storage, *, dist_info=None, progress: bool = True):
+    """:func:`make_tokenizer`, trained on the frames of ``storage`` when it is trainable
+    (``tokenizer.train.steps`` > 0) and saved to ``<output_dir>/tokenizer.pt``.
+
+    A saved tokenizer of the same configuration, step count and dataset size is reused; under DDP
+    rank 0 trains it and the other ranks load it.
+    """
+    from awp_rl.training import DistInfo, fit_tokenizer
+
+    cfg = as_config(cfg)
+    dist_info = dist_info or DistInfo()
+    tokenizer = make_tokenizer(cfg)
+    steps = int(_get(cfg, "tokenizer.train.steps", 0))
+    if not getattr(tokenizer, "trainable", False) or steps == 0:
+        return tokenizer
+    path = Path(_get(cfg, "output_dir", "outputs")) / f"tokenizer_{len(storage)}steps.pt"
+    kwargs = dict(steps=steps, batch_size=int(_get(cfg, "tokenizer.train.batch_size", 64)),
+                  lr=float(_get(cfg, "tokenizer.train.lr", 1e-3)), keys=task_dims(cfg)["views"],
+                  seed=int(_get(cfg, "seed", 0)))
+    if dist_info.is_main:
+        tokenizer, _ = fit_tokenizer(tokenizer, storage, path, progress=progress, **kwargs)
+    if dist_info.world_size > 1:
+        import torch.distributed as dist
+
+        dist.barrier()
+        if not dist_info.is_main:
+            tokenizer, info = fit_tokenizer(tokenizer, storage, path, progress=False, **kwargs)
+    return tokenizer
 
 
 def _horizons(cfg: DictConfig) -> Horizons:
@@ -396,9 +444,134 @@ def make_scheduler(cfg: Any, optimizer, total_steps: int | None = None) -> torch
     return torch.optim.lr_scheduler.LambdaLR(optimizer, schedule)
 
 
-def config_to_json(cfg: Any) -> str:
-    """The resolved config as JSON (saved beside results)."""
-    return json.dumps(OmegaConf.to_container(as_config(cfg), resolve=True), indent=1, default=str)
+# ---------------------------------------------------------------------------------------- trainer
+def make_trainer(cfg: Any, policy, storage, *, dist_info=None, logger=None, loss=None):
+    """The :class:`~awp_rl.training.Trainer` of ``cfg.train`` / ``cfg.optim`` for ``policy`` on ``storage``.
+
+    Checkpoints go to ``<output_dir>/checkpoints`` (``train.checkpoint_every``); the EMA, clipping,
+    bf16 and logging settings come from ``cfg.train``. ``loss`` defaults to :func:`make_loss`.
+    """
+    from awp_rl.training import DistInfo, Trainer
+
+    cfg = as_config(cfg)
+    dist_info = dist_info or DistInfo()
+    loss = loss if loss is not None else make_loss(cfg, policy)
+    optimizer = make_optimizer(cfg, policy.parameters())
+    steps = int(_get(cfg, "train.steps", 1000))
+    ema = _get(cfg, "train.ema_decay", 0.999)
+    return Trainer(
+        policy, loss, make_sampler(cfg, storage, rank=dist_info.rank), optimizer, steps=steps,
+        scheduler=make_scheduler(cfg, optimizer, steps), grad_clip=_get(cfg, "train.grad_clip", 1.0),
+        ema_decay=None if ema in (None, 0, "none") else float(ema), bf16=bool(_get(cfg, "train.bf16", False)),
+        log_every=int(_get(cfg, "train.log_every", 10)), checkpoint_every=int(_get(cfg, "train.checkpoint_every", 0)),
+        checkpoint_dir=Path(_get(cfg, "output_dir", "outputs")) / "checkpoints", logger=logger,
+        progress=bool(_get(cfg, "train.progress", True)), dist_info=dist_info,
+        checkpoint_extra={"recipe_config": OmegaConf.to_container(cfg, resolve=True)},
+    )
+
+
+# ------------------------------------------------------------------------------------- evaluation
+_PUSHT_DOMAINS = ("original", "texture", "light", "color")
+_CONTACT_SHIFTS = {"tilt": {"tilt_deg": 10.0}, "friction": {"friction": 0.2}, "mass": {"mass_scale": 3.0}}
+
+
+def make_domains(cfg: Any, domains=None) -> dict[str, Callable]:
+    """``{domain: env_factory(seed)}`` for ``eval.domains`` (policy history ``T_c``).
+
+    PushT: ``original``, ``texture``, ``light``, ``color`` (the visual shifts). Contact: ``original``
+    and physical shifts, given as names of the defaults (``tilt``, ``friction``, ``mass``) or as a
+    mapping ``{name: {tilt_deg, friction, mass_scale}}``.
+
+    >>> sorted(make_domains({"env": {"name": "pusht"}, "eval": {"domains": ["original", "light"]}}))
+    ['light', 'original']
+    """
+    cfg = as_config(cfg)
+    task = _task(cfg)
+    domains = _plain(domains if domains is not None else _get(cfg, "eval.domains", ["original"]))
+    if isinstance(domains, str):
+        domains = [domains]
+    if task == "pusht":
+        bad = [d for d in domains if d not in _PUSHT_DOMAINS]
+        if bad:
+            raise ValueError(f"unknown PushT domain(s) {bad}; expected some of {_PUSHT_DOMAINS}")
+        return {d: make_env_factory(cfg, shift=None if d == "original" else d) for d in domains}
+    if isinstance(domains, Mapping):
+        shifts = dict(domains)
+    else:
+        bad = [d for d in domains if d != "original" and d not in _CONTACT_SHIFTS]
+        if bad:
+            raise ValueError(f"unknown contact domain(s) {bad}; expected 'original', {sorted(_CONTACT_SHIFTS)} "
+                             "or a mapping {name: {tilt_deg, friction, mass_scale}}")
+        shifts = {d: (None if d == "original" else _CONTACT_SHIFTS[d]) for d in domains}
+    return {d: make_env_factory(cfg, shift=shift) for d, shift in shifts.items()}
+
+
+def eval_seeds(cfg: Any) -> list[int]:
+    """``eval.n_episodes`` seeds from ``eval.first_seed`` (disjoint from the demonstration seeds).
+
+    >>> eval_seeds({"eval": {"n_episodes": 3, "first_seed": 10}})
+    [10, 11, 12]
+    """
+    cfg = as_config(cfg)
+    first, n = int(_get(cfg, "eval.first_seed", 0)), int(_get(cfg, "eval.n_episodes", 20))
+    seeds = list(range(first, first + n))
+    demo_first = int(_get(cfg, "data.first_seed", 100_000))
+    demo = range(demo_first, demo_first + int(_get(cfg, "data.n_episodes", 40)))
+    overlap = sorted(set(seeds) & set(demo))
+    if overlap:
+        raise ValueError(f"evaluation seeds {overlap[:5]} overlap the demonstration seeds "
+                         f"{demo.start}..{demo.stop - 1}: move eval.first_seed or data.first_seed")
+    return seeds
+
+
+def make_methods(cfg: Any, policy) -> dict[str, Any]:
+    """The rows of the results table for a trained ``policy``: ``AWP`` and, for each
+    ``eval.ablation_steps`` entry ``n``, ``AWP (n steps)`` (the sampling-steps ablation)."""
+    from awp_rl.evaluation import Method
+
+    cfg = as_config(cfg)
+    methods: dict[str, Any] = {"AWP": Method("AWP", policy=policy, num_steps=_get(cfg, "eval.num_steps", None))}
+    for n in _get(cfg, "eval.ablation_steps", []) or []:
+        methods[f"AWP ({int(n)} steps)"] = Method(f"AWP ({int(n)} steps)", policy=policy, num_steps=int(n))
+    return methods
+
+
+def run_evaluation(cfg: Any, methods: Mapping[str, Any], *, progress: bool = True):
+    """Evaluate ``methods`` in every domain of ``eval.domains`` on :func:`eval_seeds` (plus the random
+    baseline when ``eval.random_baseline``): a list of :class:`~awp_rl.evaluation.SuiteRow`.
+
+    The score is the per-episode maximum of the reward (PushT) or of ``eval.score_key`` (the
+    contact task: ``coverage``, the erased fraction)."""
+    from awp_rl.evaluation import evaluate_suite
+
+    cfg = as_config(cfg)
+    h = _horizons(cfg)
+    demo_first = int(_get(cfg, "data.first_seed", 100_000))
+    return evaluate_suite(
+        methods, make_domains(cfg), eval_seeds(cfg),
+        n_action_steps=int(_get(cfg, "eval.n_action_steps", max(1, h.horizon // 2))),
+        max_steps=int(_get(cfg, "eval.max_steps", _get(cfg, "env.max_steps", 300))),
+        num_envs=int(_get(cfg, "eval.num_envs", 1)), include_random=bool(_get(cfg, "eval.random_baseline", True)),
+        progress=progress, demo_seeds=range(demo_first, demo_first + int(_get(cfg, "data.n_episodes", 40))),
+        score_key=_get(cfg, "eval.score_key", None),
+    )
+
+
+def write_report(cfg: Any, rows, meta: Mapping[str, Any] | None = None) -> dict[str, Path]:
+    """``<results_dir>/<name>.md`` (the table in the paper's layout) and ``.json`` (every episode),
+    plus ``<name>_scores.png`` when matplotlib is installed. ``meta`` gets the resolved config."""
+    from awp_rl.results import plot_scores, write_results
+
+    cfg = as_config(cfg)
+    name = str(_get(cfg, "name", "run"))
+    out = Path(_get(cfg, "results_dir", "results"))
+    meta = {**dict(meta or {}), "config": OmegaConf.to_container(cfg, resolve=True)}
+    paths = write_results(rows, out, name=name, title=f"{_task(cfg)} — {name}", meta=meta)
+    try:
+        paths["plot"] = plot_scores(rows, out / f"{name}_scores.png", title=f"{_task(cfg)} — {name}")
+    except ImportError:  # matplotlib (extra "plots") not installed: the table and JSON are enough
+        pass
+    return paths
 
 
 def output_dir(cfg: Any) -> Path:
@@ -406,3 +579,77 @@ def output_dir(cfg: Any) -> Path:
     path = Path(_get(as_config(cfg), "output_dir", "outputs"))
     os.makedirs(path, exist_ok=True)
     return path
+
+
+# ------------------------------------------------------------------------------------ the recipe
+def run_recipe(cfg: Any) -> dict[str, Any]:
+    """The whole offline recipe, as ``recipes/<task>/main.py`` runs it::
+
+        1. demonstrations   make_dataset          (rank 0 collects; the other ranks reopen them)
+        2. tokenizer        make_trained_tokenizer (trained on the demo frames when trainable)
+        3. AWP offline      make_policy -> make_trainer -> Trainer.train  (resume=true continues)
+        4. evaluation       run_evaluation (rank 0; AWP + ablation rows + random, same seeds)
+        5. report           write_report -> <results_dir>/<name>.md|json|_scores.png; table printed
+
+    Under ``torchrun`` step 3 runs with DDP. Returns ``{"rows": [...], "timings_s": {...}}``
+    (rank 0; other ranks get ``{}``).
+    """
+    import time
+
+    import torch.distributed as dist
+
+    from awp_rl.results import results_table
+    from awp_rl.training import init_distributed, make_logger
+
+    cfg = as_config(cfg)
+    t_start = time.perf_counter()
+    info = init_distributed(device=_get(cfg, "device", "cpu"))
+    if _get(cfg, "num_threads", None):
+        torch.set_num_threads(int(cfg.num_threads))
+    output_dir(cfg)
+    progress = bool(_get(cfg, "train.progress", True))
+    timings: dict[str, float] = {}
+
+    t = time.perf_counter()
+    storage = make_dataset(cfg, progress=progress) if info.is_main else None
+    if info.world_size > 1:
+        dist.barrier()
+    if storage is None:
+        storage = make_dataset(cfg, progress=False)  # the same request: reopens rank 0's dataset
+    timings["demos_s"] = time.perf_counter() - t
+
+    t = time.perf_counter()
+    tokenizer = make_trained_tokenizer(cfg, storage, dist_info=info, progress=progress)
+    timings["tokenizer_s"] = time.perf_counter() - t
+
+    policy = make_policy(cfg, tokenizer=tokenizer, normalizers=make_normalizers(cfg, storage)).to(info.device)
+    logger = make_logger(_get(cfg, "logger.backend", "csv"),
+                         _get(cfg, "logger.dir", str(Path(_get(cfg, "output_dir", "outputs")) / "logs"))
+                         ) if info.is_main else None
+    trainer = make_trainer(cfg, policy, storage, dist_info=info, logger=logger)
+    if _get(cfg, "resume", False) and trainer.resume() and info.is_main:
+        print(f"[train] resumed from step {trainer.step}", flush=True)
+    t = time.perf_counter()
+    summary = trainer.train()
+    timings["train_s"] = time.perf_counter() - t
+    if info.is_main:
+        print(f"[train] {summary.steps} steps, final loss {summary.final_loss:.4f}, "
+              f"{summary.samples_per_second:.0f} samples/s, {timings['train_s']:.0f}s", flush=True)
+
+    result: dict[str, Any] = {}
+    if info.is_main:
+        t = time.perf_counter()
+        rows = run_evaluation(cfg, make_methods(cfg, trainer.eval_policy.cpu()), progress=True)
+        timings["eval_s"] = time.perf_counter() - t
+        timings["total_s"] = time.perf_counter() - t_start
+        meta = {"timings_s": timings, "demo_steps": len(storage), "parameters": policy.parameter_counts(),
+                "train": {"steps": summary.steps, "start_step": summary.start_step, "final_loss": summary.final_loss,
+                          "samples_per_s": summary.samples_per_second, "world_size": info.world_size}}
+        paths = write_report(cfg, rows, meta)
+        print(f"\n{results_table(rows, sem=True)}\n", flush=True)
+        print(f"[done] {timings['total_s'] / 60:.1f} min; table: {paths['md']}", flush=True)
+        result = {"rows": [r.to_dict() for r in rows], "timings_s": timings}
+    if info.world_size > 1:
+        dist.barrier()
+        dist.destroy_process_group()
+    return result

@@ -1,0 +1,90 @@
+# Contact recipe: the MuJoCo wiping task with a wrist force/torque sensor (awp_rl/envs/contact.py).
+# Expert demonstrations (force-feedback wiping) -> AWP with the force predictor -> evaluation in the
+# nominal domain and under physical shifts. Fields as in recipes/pusht/config.yaml.
+defaults:
+  - _self_
+  - preset: main          # main | smoke (tests)
+
+name: main
+seed: 0
+output_dir: outputs/contact/${name}
+results_dir: results/contact
+resume: false
+num_threads: null
+device: cpu
+
+env:
+  name: contact
+  image_size: 32           # static + wrist camera
+  cameras: [static, wrist] # -> pixels, pixels_wrist (two views of the world model)
+  max_steps: 200           # 10 s at 20 Hz
+
+data:
+  n_episodes: 20
+  first_seed: 100000       # evaluation seeds 0 .. 99999
+  path: ${output_dir}/demos
+  in_memory: true
+  expert: {}               # ContactExpert arguments (target_force, speed, tare, ...)
+  normalizers:
+    action: minmax
+    state: minmax
+    force: {type: quantile, q_low: 0.01, q_high: 0.99}   # paper: quantile scaling for force
+
+tokenizer:
+  kind: pixel_patch
+  patch: 8
+  train: {steps: 0, batch_size: 64, lr: 1.0e-3}
+
+model:
+  preset: tiny
+  sizes: {}
+  horizons: {history: 2, horizon: 16, future_frames: 2, frame_stride: 4}
+  fusion: mmsa
+  num_steps: 10
+  with_world_model: true
+  with_force: true         # the force predictor stream; false = the "without force predictor" row
+  known_attends_known: false
+
+loss:
+  p_action: 0.5
+  time_sampling: logit_normal
+
+optim:
+  lr: 1.0e-3
+  betas: [0.9, 0.999]
+  weight_decay: 0.0
+  decay_steps: 0.3
+  final_lr_fraction: 0.01
+
+train:
+  steps: 1500
+  batch_size: 32
+  grad_clip: 1.0
+  ema_decay: 0.995
+  bf16: false
+  log_every: 25
+  checkpoint_every: 500
+  progress: true
+
+eval:
+  n_episodes: 10
+  first_seed: 0
+  domains: [original, tilt, friction, mass]   # physical shifts: tilted board, slippery board, heavier eraser
+  n_action_steps: 8
+  max_steps: 200
+  num_envs: 5
+  num_steps: null
+  random_baseline: true
+  score_key: coverage       # score = per-episode max of the erased fraction (the reward is its increase)
+  ablation_steps: []
+
+logger:
+  backend: csv
+  dir: ${output_dir}/logs
+
+hydra:
+  run:
+    dir: ${output_dir}/hydra
+  output_subdir: null
+  job:
+    chdir: false

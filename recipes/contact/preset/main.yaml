@@ -1,0 +1,3 @@
+# @package _global_
+# Default contact run: tiny streams, 32² static + wrist frames, 20 demonstrations.
+name: main

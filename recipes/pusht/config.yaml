@@ -1,0 +1,88 @@
+# PushT recipe: expert demonstrations -> tokenizer -> AWP offline -> evaluation -> results table.
+# The `preset` group (preset/*.yaml) sets the sizes of a run; every field below can be overridden on
+# the command line, e.g. `python recipes/pusht/main.py preset=small train.steps=3000`.
+defaults:
+  - _self_
+  - preset: main          # main (the README's main job) | small (the full CPU run) | smoke (tests)
+
+name: main                 # run name: outputs/pusht/<name>/ (demos, checkpoints, logs), results/pusht/<name>.*
+seed: 0
+output_dir: outputs/pusht/${name}
+results_dir: results/pusht
+resume: false              # continue from <output_dir>/checkpoints/last.pt (and reuse demos / tokenizer)
+num_threads: null          # torch intra-op threads (null: torch's default)
+device: cpu                # cpu | cuda | auto
+
+env:
+  name: pusht
+  image_size: 64           # side of the rendered frames
+  max_steps: 300           # PushT episode limit (demos and evaluation)
+  obs_keys: [pixels, state]   # state = agent xy (paper-faithful); pixels carry the block
+
+data:
+  n_episodes: 40           # expert demonstrations (seeds first_seed, first_seed + 1, ...)
+  first_seed: 100000       # DEMO_SEED_OFFSET: evaluation seeds 0 .. 99999 never overlap
+  path: ${output_dir}/demos
+  in_memory: true          # read the dataset into RAM (fast window gathers)
+  normalizers: {action: minmax, state: minmax}
+
+tokenizer:                 # E(.): kind + arguments of awp_rl.modules.tokenizers.make_tokenizer
+  kind: pixel_patch        # pixel_patch (no training) | conv_autoencoder (trained below)
+  patch: 8
+  train:                   # only for trainable tokenizers
+    steps: 0
+    batch_size: 64
+    lr: 1.0e-3
+
+model:
+  preset: tiny             # stream sizes: tiny | small | paper | paper_sim (awp_rl.modules.config)
+  sizes: {}                # per-stream StreamConfig overrides, e.g. {action_expert: {depth: 4}}
+  horizons: {history: 2, horizon: 16, future_frames: 2, frame_stride: 4}   # T_c, T_a, T_f, k
+  fusion: mmsa             # mmsa | concat | cross_attention
+  num_steps: 10            # Euler sampling steps
+  with_world_model: true
+  known_attends_known: false
+
+loss:
+  p_action: 0.5            # probability of mode I per sample (paper: both modes); 1.0 = no world-model loss
+  time_sampling: logit_normal
+
+optim:
+  lr: 1.0e-3
+  betas: [0.9, 0.999]
+  weight_decay: 0.0
+  decay_steps: 0.3         # linear decay to final_lr_fraction over the last 30 % of the steps (or a step count)
+  final_lr_fraction: 0.01  # paper: 1 %
+
+train:
+  steps: 1500
+  batch_size: 32           # per process (DDP: global batch = batch_size * world size)
+  grad_clip: 1.0
+  ema_decay: 0.995
+  bf16: false              # autocast bf16 on CPU: faster for `small`, slower for `tiny` (measured)
+  log_every: 25
+  checkpoint_every: 500
+  progress: true
+
+eval:
+  n_episodes: 20           # evaluation seeds first_seed .. first_seed + n - 1
+  first_seed: 0
+  domains: [original]      # original | texture | light | color
+  n_action_steps: 8
+  max_steps: 300
+  num_envs: 10             # envs stepped together (one batched policy call)
+  num_steps: null          # sampler steps at evaluation (null: model.num_steps)
+  random_baseline: true
+  score_key: null          # null: the reward (PushT score = mean of per-episode max reward)
+  ablation_steps: []       # extra rows with these sampler steps, e.g. [2, 5, 20]
+
+logger:
+  backend: csv             # csv | tensorboard | wandb | none
+  dir: ${output_dir}/logs
+
+hydra:
+  run:
+    dir: ${output_dir}/hydra
+  output_subdir: null
+  job:
+    chdir: false

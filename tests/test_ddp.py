@@ -1,0 +1,71 @@
+"""DDP: the Trainer under ``torchrun --nproc_per_node=2`` (gloo on CPU) keeps the replicas identical.
+
+The test launches this file as the torchrun worker (``__main__`` below): each rank builds the
+same tiny policy from the builders, samples its own windows (different per rank), trains a few
+steps with DDP, checkpoints, and writes its final weights; the test then compares the ranks.
+"""
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import torch
+
+STEPS = 3
+
+
+def _worker(out: Path) -> None:
+    torch.set_num_threads(1)
+    sys.path.insert(0, str(Path(__file__).parent))
+    from test_training import _cfg, _storage
+
+    from awp_rl import builders as B
+    from awp_rl.training import init_distributed
+
+    info = init_distributed()
+    assert info.world_size == 2, info
+    cfg = _cfg(**{"train.steps": STEPS, "output_dir": str(out), "train.progress": "false"})
+    storage = _storage()
+    policy = B.make_policy(cfg, normalizers=B.make_normalizers(cfg, storage))
+    if info.rank == 1:  # a different init on rank 1: DDP must broadcast rank 0's weights
+        with torch.no_grad():
+            for p in policy.parameters():
+                p.add_(1.0)
+    trainer = B.make_trainer(cfg, policy, storage, dist_info=info)
+    first_batch = trainer.sampler.sample()["state"]
+    torch.save(first_batch, out / f"batch{info.rank}.pt")
+    trainer.train()
+    torch.save(policy.state_dict(), out / f"rank{info.rank}.pt")
+    torch.save(trainer.eval_policy.state_dict(), out / f"ema{info.rank}.pt")
+    torch.distributed.destroy_process_group()
+
+
+def test_two_gloo_replicas_stay_identical(tmp_path):
+    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(Path(__file__).parents[1]))
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", "--master_port=0",
+           "--rdzv_backend=c10d", "--rdzv_endpoint=localhost:0", __file__, str(tmp_path)]
+    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=240)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    # each rank sampled its own windows ...
+    assert not torch.equal(torch.load(tmp_path / "batch0.pt"), torch.load(tmp_path / "batch1.pt"))
+    # ... yet after DDP training both replicas hold the same weights (and EMA)
+    for kind in ("rank", "ema"):
+        a, b = torch.load(tmp_path / f"{kind}0.pt"), torch.load(tmp_path / f"{kind}1.pt")
+        assert a.keys() == b.keys()
+        for k in a:
+            assert torch.equal(a[k], b[k]), f"{kind} {k} differs between the replicas"
+    # rank 0 wrote the checkpoint, with the training state of the final step
+    from awp_rl.checkpoint import read_checkpoint
+
+    payload = read_checkpoint(tmp_path / "checkpoints" / "last.pt")
+    assert payload["extra"]["step"] == STEPS and payload["extra"]["trainer"]["world_size"] == 2
+    assert len(payload["extra"]["trainer"]["rng"]) == 2  # every rank's RNG state, for resume
+    trained = torch.load(tmp_path / "rank0.pt")
+    key = next(k for k in trained if "action" in k and k.endswith("final_layer.linear.weight"))
+    assert trained[key].abs().sum() > 0  # zero-initialised head: moved by training
+
+
+if __name__ == "__main__":
+    _worker(Path(sys.argv[1]))

@@ -1,0 +1,53 @@
+"""Subprocess smoke tests of every recipe script with tiny overrides (TorchRL's sota-implementations style).
+
+Each run uses the recipe's ``smoke`` preset (2 short demonstrations, 3 training steps, one short
+evaluation episode) in a temporary output folder and checks what the script promises: a results
+table on stdout, the markdown/JSON results, a checkpoint with the trained step, and that
+``resume=true`` continues from that checkpoint.
+"""
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _run(script: str, tmp_path: Path, *overrides: str, timeout: int = 240) -> str:
+    env = dict(os.environ, OMP_NUM_THREADS="1", MUJOCO_GL=os.environ.get("MUJOCO_GL", "egl"),
+               PYTHONPATH=str(ROOT))
+    cmd = [sys.executable, str(ROOT / script), "preset=smoke", f"output_dir={tmp_path / 'out'}",
+           f"results_dir={tmp_path / 'results'}", "num_threads=1", *overrides]
+    proc = subprocess.run(cmd, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=timeout)
+    assert proc.returncode == 0, f"{' '.join(cmd)}\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}"
+    return proc.stdout
+
+
+def _checkpoint_step(tmp_path: Path) -> int:
+    from awp_rl.checkpoint import read_checkpoint
+
+    return read_checkpoint(tmp_path / "out" / "checkpoints" / "last.pt")["extra"]["step"]
+
+
+@pytest.mark.parametrize("recipe", ["pusht", "contact"])
+def test_main_end_to_end_and_resume(recipe, tmp_path):
+    out = _run(f"recipes/{recipe}/main.py", tmp_path)
+    assert "| method |" in out and "| AWP |" in out and "| random |" in out, out[-2000:]
+    results = json.loads((tmp_path / "results" / "smoke.json").read_text())
+    methods = {row["method"] for row in results["rows"]}
+    assert {"AWP", "random"} <= methods
+    assert all(row["n_episodes"] == 1 for row in results["rows"])
+    assert (tmp_path / "results" / "smoke.md").read_text().startswith("#")
+    assert _checkpoint_step(tmp_path) == 3
+    assert (tmp_path / "out" / "logs" / "train" / "scalars" / "train" / "loss.csv").is_file()
+    # resume with more steps: continues from step 3 (demos reused, no new collection)
+    out = _run(f"recipes/{recipe}/main.py", tmp_path, "resume=true", "train.steps=4", "eval.random_baseline=false")
+    assert "resumed from step 3" in out
+    assert _checkpoint_step(tmp_path) == 4
+    rows = (tmp_path / "out" / "logs" / "train" / "scalars" / "train" / "loss.csv").read_text().split()
+    assert [int(r.split(",")[0]) for r in rows] == [1, 2, 3, 4]

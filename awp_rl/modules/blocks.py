@@ -26,11 +26,14 @@ def _adaln(dim: int, lora_dim: int, n: int) -> nn.Sequential:
 
 
 def modulate(x: torch.Tensor, shift: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
-    """``x * (1 + scale) + shift`` with per-group vectors: x [B, N, D], shift/scale [B, G, D]."""
+    """``x * (1 + scale) + shift`` with per-group vectors: x [B, N, D], shift/scale [B, G, D].
+
+    One fused pass over ``x`` (``addcmul``) instead of a multiply and an add."""
     b, n, d = x.shape
     g = shift.shape[1]
     x = x.view(b, g, n // g, d)  # [B, N, D] -> [B, G, n, D]
-    return (x * (1 + scale.unsqueeze(2)) + shift.unsqueeze(2)).view(b, n, d)
+    scale, shift = _like(scale, x), _like(shift, x)
+    return torch.addcmul(shift.unsqueeze(2), x, 1 + scale.unsqueeze(2)).view(b, n, d)
 
 
 def gated(x: torch.Tensor, gate: torch.Tensor) -> torch.Tensor:
@@ -38,6 +41,73 @@ def gated(x: torch.Tensor, gate: torch.Tensor) -> torch.Tensor:
     b, n, d = x.shape
     g = gate.shape[1]
     return (x.view(b, g, n // g, d) * gate.unsqueeze(2)).view(b, n, d)
+
+
+def add_gated(residual: torch.Tensor, x: torch.Tensor, gate: torch.Tensor) -> torch.Tensor:
+    """``residual + gate * x`` in one fused pass (per-group gates): residual, x [B, N, D], gate [B, G, D].
+
+    >>> import torch
+    >>> r, x, g = torch.randn(2, 6, 4), torch.randn(2, 6, 4), torch.randn(2, 3, 4)
+    >>> torch.allclose(add_gated(r, x, g), r + gated(x, g))
+    True
+    """
+    b, n, d = x.shape
+    g = gate.shape[1]
+    out = torch.addcmul(residual.view(b, g, n // g, d), x.view(b, g, n // g, d), _like(gate, x).unsqueeze(2))
+    return out.view(b, n, d)
+
+
+def _like(v: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """``v`` in ``x``'s dtype when ``x`` is in reduced precision (bf16 autocast: the modulation comes
+    out of fp32 maths, the activations out of bf16 matmuls; mixing them would promote to fp32)."""
+    return v.to(x.dtype) if v.dtype != x.dtype and x.dtype in (torch.bfloat16, torch.float16) else v
+
+
+def _rms_norm(norm: nn.RMSNorm, x: torch.Tensor) -> torch.Tensor:
+    """``norm(x)`` through the fused kernel also under autocast (a bf16 input with the fp32 weight
+    falls back to an unfused fp32 composite, ~5 passes over ``x``, and warns)."""
+    weight = norm.weight
+    if weight is not None and weight.dtype != x.dtype:
+        weight = weight.to(x.dtype)
+    return F.rms_norm(x, norm.normalized_shape, weight, norm.eps)
+
+
+# Score tensors up to this many elements (batch * heads * queries * keys) take the matmul path of
+# :func:`attention` in reduced precision on CPU; larger ones use SDPA's flash kernel (memory O(N)).
+MATH_ATTENTION_MAX_SCORES = 1 << 23
+
+
+def attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, mask: torch.Tensor | None = None) -> torch.Tensor:
+    """Scaled dot-product attention of ``q`` [B, H, Nq, hd] over ``k``/``v`` [B, H, Nk, hd];
+    ``mask`` (bool, True = may attend) broadcasts to [B, H, Nq, Nk].
+
+    Same result as ``F.scaled_dot_product_attention`` (up to rounding), faster on CPU in bf16 for
+    the short sequences of the ``tiny``/``small`` presets: there SDPA's flash kernel costs far more
+    than its FLOPs (its backward ran at ~2 % of the bf16 matmul peak at 48-80 tokens, measured in
+    ``benchmarks/bench_train_step.py``), while two AMX batched matmuls and a softmax do not.
+    Scores are rounded to bf16 before the fp32 softmax, as in autocast matmul attention on GPUs.
+    Long sequences (score tensor > :data:`MATH_ATTENTION_MAX_SCORES` elements), fp32 inputs and
+    other devices use SDPA.
+
+    >>> import torch, torch.nn.functional as F
+    >>> q, k, v = torch.randn(3, 2, 4, 40, 16).unbind(0)
+    >>> ref = F.scaled_dot_product_attention(q, k, v)
+    >>> bool(torch.equal(attention(q, k, v), ref))  # fp32: SDPA itself
+    True
+    >>> fast = attention(q.bfloat16(), k.bfloat16(), v.bfloat16())
+    >>> fast.dtype, bool((fast.float() - ref).abs().max() < 0.05)
+    (torch.bfloat16, True)
+    """
+    reduced = q.dtype in (torch.bfloat16, torch.float16)
+    if not (reduced and q.device.type == "cpu" and
+            q.shape[0] * q.shape[1] * q.shape[2] * k.shape[2] <= MATH_ATTENTION_MAX_SCORES):
+        return F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
+    k, v = k.to(q.dtype), v.to(q.dtype)
+    scores = torch.matmul(q * (q.shape[-1] ** -0.5), k.transpose(-1, -2))  # [B, H, Nq, Nk]
+    if mask is not None:
+        scores = scores.masked_fill(~mask, float("-inf"))
+    probs = torch.softmax(scores, dim=-1, dtype=torch.float32).to(q.dtype)
+    return torch.matmul(probs, v)  # [B, H, Nq, hd]
 
 
 class Attention(nn.Module):
@@ -63,21 +133,24 @@ class Attention(nn.Module):
         self.v_proj = nn.Linear(context_dim, inner, bias=False)
         self.output_proj = nn.Linear(inner, dim, bias=False)
 
-    def _heads(self, x: torch.Tensor) -> torch.Tensor:
+    def _split(self, x: torch.Tensor) -> torch.Tensor:
         b, n, _ = x.shape
-        return x.view(b, n, self.num_heads, self.head_dim).transpose(1, 2)  # [B, N, H*hd] -> [B, H, N, hd]
+        return x.view(b, n, self.num_heads, self.head_dim)  # [B, N, H*hd] -> [B, N, H, hd] (a view)
 
     def qkv(self, x: torch.Tensor, context: torch.Tensor | None = None, rope=None):
-        """Normalised (and rotated) q, k, v, each ``[B, H, N, hd]``."""
+        """Normalised (and rotated) q, k, v, each ``[B, H, N, hd]``.
+
+        QK-norm and RoPE run on the contiguous ``[B, N, H, hd]`` projections; the returned tensors
+        are transposed views of them (SDPA and ``torch.cat`` take strided inputs)."""
         context = x if context is None else context
-        q = self.q_norm(self._heads(self.q_proj(x)))
-        k = self.k_norm(self._heads(self.k_proj(context)))
-        v = self._heads(self.v_proj(context))
+        q = _rms_norm(self.q_norm, self._split(self.q_proj(x)))
+        k = _rms_norm(self.k_norm, self._split(self.k_proj(context)))
+        v = self._split(self.v_proj(context))
         if rope is not None:
-            cos, sin = rope
+            cos, sin = (r.unsqueeze(1) for r in rope)  # [N, hd] -> [N, 1, hd]: broadcast over heads
             q = apply_rope(q, cos, sin)
             k = apply_rope(k, cos, sin)
-        return q, k, v
+        return q.transpose(1, 2), k.transpose(1, 2), v.transpose(1, 2)  # [B, N, H, hd] -> [B, H, N, hd]
 
     def out(self, o: torch.Tensor) -> torch.Tensor:
         """``[B, H, N, hd]`` attention output -> ``[B, N, dim]``."""
@@ -86,7 +159,7 @@ class Attention(nn.Module):
 
     def forward(self, x: torch.Tensor, context: torch.Tensor | None = None, rope=None) -> torch.Tensor:
         q, k, v = self.qkv(x, context, rope)
-        return self.out(F.scaled_dot_product_attention(q, k, v))
+        return self.out(attention(q, k, v))
 
 
 class FeedForward(nn.Module):
@@ -138,18 +211,18 @@ class DiTBlock(nn.Module):
     def attention_output(self, x: torch.Tensor, o: torch.Tensor, gate: torch.Tensor, emb: torch.Tensor,
                          adaln_lora: torch.Tensor | None, context: torch.Tensor | None) -> torch.Tensor:
         """Second half: residual of the attention output, then cross-attention and the MLP."""
-        x = x + gated(self.self_attn.out(o), gate)
+        x = add_gated(x, self.self_attn.out(o), gate)
         if self.cross_attn is not None and context is not None:
             shift, scale, gate = self._mod(self.adaln_modulation_cross_attn, emb, adaln_lora)
             h = modulate(self.layer_norm_cross_attn(x), shift, scale)
-            x = x + gated(self.cross_attn(h, context), gate)
+            x = add_gated(x, self.cross_attn(h, context), gate)
         shift, scale, gate = self._mod(self.adaln_modulation_mlp, emb, adaln_lora)
         h = modulate(self.layer_norm_mlp(x), shift, scale)
-        return x + gated(self.mlp(h), gate)
+        return add_gated(x, self.mlp(h), gate)
 
     def forward(self, x, emb, adaln_lora=None, rope=None, context=None) -> torch.Tensor:
         q, k, v, gate = self.attention_inputs(x, emb, adaln_lora, rope)
-        return self.attention_output(x, F.scaled_dot_product_attention(q, k, v), gate, emb, adaln_lora, context)
+        return self.attention_output(x, attention(q, k, v), gate, emb, adaln_lora, context)
 
 
 class FinalLayer(nn.Module):

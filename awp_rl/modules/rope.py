@@ -46,7 +46,11 @@ def rope_3d(t: int, h: int, w: int, head_dim: int, ratios=(1.0, 1.0, 1.0),
 
 
 def apply_rope(x: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor) -> torch.Tensor:
-    """Rotate ``x`` [B, H, N, hd] by the angles of ``cos``/``sin`` [N, hd] (rotate-half layout)."""
+    """Rotate ``x`` [..., N, hd] by the angles of ``cos``/``sin`` (broadcastable to ``x``; e.g.
+    [N, hd] for ``x`` [B, H, N, hd], or [N, 1, hd] for ``x`` [B, N, H, hd]), rotate-half layout.
+
+    Computed in ``x``'s dtype (fp32 stays exact; under bf16 autocast this avoids three fp32
+    round trips of q and k): ``x * cos + rotate_half(x) * sin`` in two passes."""
     x1, x2 = x.chunk(2, dim=-1)
     rotated = torch.cat([-x2, x1], dim=-1)
-    return (x.float() * cos + rotated.float() * sin).to(x.dtype)
+    return torch.addcmul(x * cos.to(x.dtype), rotated, sin.to(x.dtype))

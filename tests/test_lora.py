@@ -203,3 +203,15 @@ class TestSaveLoadMerge:
         assert not has_lora(policy) and not any(".lora_" in n for n, _ in policy.named_parameters())
         # fp32: merging changes the summation order only
         _assert_same(_outputs(policy, td), expected, atol=1e-5)
+
+
+def test_seeded_initialisation_leaves_the_global_rng_alone():
+    a, b = _make_policy(), _make_policy()
+    torch.manual_seed(5)
+    state = torch.random.get_rng_state()
+    add_lora(a, rank=4, layers=1, seed=3)
+    assert torch.equal(torch.random.get_rng_state(), state)
+    torch.manual_seed(99)
+    add_lora(b, rank=4, layers=1, seed=3)
+    assert all(torch.equal(p, q) for p, q in zip(lora_parameters(a), lora_parameters(b)))
+    assert any(float(p.abs().sum()) > 0 for p in lora_parameters(a))  # lora_A is random, lora_B zero

@@ -78,7 +78,8 @@ class AdaOLHook(TrainerHookBase):
         updates_per_sample: gradient steps per transition (paper: 2).
         log_interval: measure the discrepancy every this many transitions (0 = never).
         discrepancy_steps: Euler steps of the mode-II sampling for ô′ (``None``: the policy's).
-        lora: keyword arguments of :func:`~awp_rl.modules.lora.add_lora` (rank, layers, targets, ...).
+        lora: keyword arguments of :func:`~awp_rl.modules.lora.add_lora` (rank, layers, targets, ...; the
+            adapters' init is seeded with ``seed`` unless ``lora["seed"]`` says otherwise).
         buffer: keyword arguments of :meth:`OnlineTransitionBuffer.for_policy` (capacity, sample_every, ...).
         optimizer: ``"adam"`` (default) or ``"sgd"``; betas etc. through ``optimizer_kwargs``.
         max_grad_norm: gradient clipping (``None``: off).
@@ -128,8 +129,9 @@ class AdaOLHook(TrainerHookBase):
             if not ok:
                 raise ValueError(f"AdaOLHook: invalid {name}={locals()[name]!r}")
         self.policy = policy
+        self.seed = int(seed)
         if not has_lora(policy):
-            add_lora(policy, **(lora or {}))
+            add_lora(policy, **{"seed": self.seed, **(lora or {})})  # seeded adapter init: reproducible runs
         elif lora:
             raise ValueError("AdaOLHook: the policy already carries LoRA adapters; do not pass lora=")
         self.lr = float(lr)
@@ -142,7 +144,6 @@ class AdaOLHook(TrainerHookBase):
         self.max_relative_norm = max_relative_norm
         self.restore_prob = float(restore_prob)
         self.logger = logger
-        self.seed = int(seed)
         self.generator = torch.Generator().manual_seed(self.seed)
         self.loss = AWPLoss(policy, p_action=0.0, generator=self.generator, **(loss_kwargs or {}))
         self.buffer = OnlineTransitionBuffer.for_policy(policy, **(buffer or {}))

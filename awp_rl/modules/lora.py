@@ -136,7 +136,8 @@ def _suffixes(targets: Sequence[str]) -> tuple[str, ...]:
 
 
 def add_lora(policy: nn.Module, rank: int = 16, layers: int = 4, targets: Sequence[str] = ("attention",), *,
-             alpha: float | None = None, dropout: float = 0.0, streams: Sequence[str] | None = None) -> list[str]:
+             alpha: float | None = None, dropout: float = 0.0, streams: Sequence[str] | None = None,
+             seed: int | None = None) -> list[str]:
     """Inject LoRA (peft) into the first ``layers`` blocks of every stream of ``policy``; freeze the rest.
 
     Args:
@@ -147,6 +148,8 @@ def add_lora(policy: nn.Module, rank: int = 16, layers: int = 4, targets: Sequen
         alpha: LoRA alpha (default ``rank``: scaling 1).
         dropout: LoRA dropout.
         streams: restrict to these streams (default all that own blocks).
+        seed: seeds the adapters' initialisation (peft draws ``lora_A`` from the global RNG; with a
+            seed the global RNG is left untouched). ``None``: the global RNG.
 
     Returns:
         The module names (relative to ``policy``) that got LoRA, sorted.
@@ -173,15 +176,10 @@ def add_lora(policy: nn.Module, rank: int = 16, layers: int = 4, targets: Sequen
     spec = LoraSpec(rank=int(rank), alpha=alpha, dropout=float(dropout), layers=int(layers),
                     targets=tuple([targets] if isinstance(targets, str) else targets),
                     requires_grad={n: p.requires_grad for n, p in policy.named_parameters()})
-    for name, net in nets.items():
-        k = min(int(layers), len(net.blocks))
-        present = [s for s in suffixes if any(_has_submodule(net.blocks[i], s) for i in range(k))]
-        if not present:
-            continue
-        cfg = peft.LoraConfig(r=int(rank), lora_alpha=alpha, lora_dropout=float(dropout), target_modules=present,
-                              layers_to_transform=list(range(k)), layers_pattern="blocks", bias="none")
-        peft.inject_adapter_in_model(cfg, net, adapter_name=ADAPTER_NAME)
-        spec.streams[name] = present
+    with torch.random.fork_rng(devices=[], enabled=seed is not None):
+        if seed is not None:
+            torch.manual_seed(int(seed))
+        _inject(peft, nets, suffixes, spec, rank, layers, alpha, dropout)
     if not spec.streams:
         raise ValueError(f"add_lora: no module of {suffixes} in the first {layers} blocks of any stream")
     lora_cls = _lora_layer_cls()
@@ -193,6 +191,18 @@ def add_lora(policy: nn.Module, rank: int = 16, layers: int = 4, targets: Sequen
         p.requires_grad_(is_lora)
     setattr(policy, _SPEC_ATTR, spec)
     return list(spec.modules)
+
+
+def _inject(peft, nets, suffixes, spec: LoraSpec, rank, layers, alpha, dropout) -> None:
+    for name, net in nets.items():
+        k = min(int(layers), len(net.blocks))
+        present = [s for s in suffixes if any(_has_submodule(net.blocks[i], s) for i in range(k))]
+        if not present:
+            continue
+        cfg = peft.LoraConfig(r=int(rank), lora_alpha=alpha, lora_dropout=float(dropout), target_modules=present,
+                              layers_to_transform=list(range(k)), layers_pattern="blocks", bias="none")
+        peft.inject_adapter_in_model(cfg, net, adapter_name=ADAPTER_NAME)
+        spec.streams[name] = present
 
 
 def _has_submodule(module: nn.Module, path: str) -> bool:

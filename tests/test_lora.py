@@ -214,4 +214,4 @@ def test_seeded_initialisation_leaves_the_global_rng_alone():
     torch.manual_seed(99)
     add_lora(b, rank=4, layers=1, seed=3)
     assert all(torch.equal(p, q) for p, q in zip(lora_parameters(a), lora_parameters(b)))
-    assert any(float(p.abs().sum()) > 0 for p in lora_parameters(a))  # lora_A is random, lora_B zero
+    assert any(float(p.detach().abs().sum()) > 0 for p in lora_parameters(a))  # lora_A is random, lora_B zero

@@ -72,6 +72,10 @@ class DiffusionBaseline(TensorDictModuleBase):
         history: T_c, steps of each key read (the newest last; ``[*B, T_c, D]`` or ``[*B, D]`` when 1).
         horizon: T_a, actions per chunk.
         num_steps: DDPM steps (train and sample).
+        beta_start, beta_end: the linear beta schedule; default: DDPM's 1e-4 .. 0.02 for 1000 steps,
+            scaled by ``1000 / num_steps`` so that the chain still ends in noise (torchrl's own
+            defaults, 1e-4 .. 0.02 at any step count, leave ``alpha_bar_T`` = 0.60 at 50 steps and
+            0.36 at 100: sampling would start from a noise level training never saw).
         hidden, depth: MLP width and number of hidden layers.
         normalizers: :class:`~awp_rl.data.normalizers.Normalizers` for the obs keys and ``"action"``.
         chunk_key: where :meth:`forward` writes the chunk ``[*B, T_a, A]``.
@@ -90,7 +94,8 @@ class DiffusionBaseline(TensorDictModuleBase):
     """
 
     def __init__(self, obs_dims: Mapping[NestedKey, int], action_dim: int, *, history: int, horizon: int,
-                 num_steps: int = 100, hidden: int = 256, depth: int = 3, normalizers: Normalizers | None = None,
+                 num_steps: int = 100, beta_start: float | None = None, beta_end: float | None = None,
+                 hidden: int = 256, depth: int = 3, normalizers: Normalizers | None = None,
                  chunk_key: NestedKey = "action_chunk", action_key: NestedKey = "action", clip_actions: bool = True):
         super().__init__()
         if not obs_dims:
@@ -102,11 +107,17 @@ class DiffusionBaseline(TensorDictModuleBase):
         self.obs_dims = {k: int(v) for k, v in obs_dims.items()}
         self.action_dim, self.history, self.horizon = int(action_dim), int(history), int(horizon)
         self.num_steps, self.hidden, self.depth = int(num_steps), int(hidden), int(depth)
+        scale = 1000.0 / self.num_steps
+        self.beta_start = float(beta_start) if beta_start is not None else 1e-4 * scale
+        self.beta_end = float(beta_end) if beta_end is not None else min(0.02 * scale, 0.999)
+        if not 0.0 < self.beta_start <= self.beta_end < 1.0:
+            raise ValueError(f"DiffusionBaseline: need 0 < beta_start <= beta_end < 1, got {self.beta_start}, {self.beta_end}")
         flat_obs = self.history * sum(self.obs_dims.values())
         flat_action = self.horizon * self.action_dim
         self.actor = DiffusionActor(action_dim=flat_action,
                                     score_network=_ScoreNet(flat_action, flat_obs, self.num_steps, hidden, depth),
-                                    num_steps=self.num_steps, in_keys=["observation"], out_keys=["action"])
+                                    num_steps=self.num_steps, beta_start=self.beta_start, beta_end=self.beta_end,
+                                    in_keys=["observation"], out_keys=["action"])
         self.normalizers = normalizers if normalizers is not None else Normalizers()
         self.chunk_key, self.action_key, self.clip_actions = chunk_key, action_key, bool(clip_actions)
         self.in_keys = list(self.obs_dims)
@@ -172,7 +183,8 @@ class DiffusionBaseline(TensorDictModuleBase):
     def config(self) -> dict:
         """Constructor arguments (with :meth:`state_dict`, enough to rebuild the baseline)."""
         return {"obs_dims": dict(self.obs_dims), "action_dim": self.action_dim, "history": self.history,
-                "horizon": self.horizon, "num_steps": self.num_steps, "hidden": self.hidden, "depth": self.depth,
+                "horizon": self.horizon, "num_steps": self.num_steps, "beta_start": self.beta_start,
+                "beta_end": self.beta_end, "hidden": self.hidden, "depth": self.depth,
                 "clip_actions": self.clip_actions,
                 "normalizers": self.normalizers.spec() if hasattr(self.normalizers, "spec") else {}}
 

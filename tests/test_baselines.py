@@ -98,3 +98,12 @@ def test_evaluates_on_pusht():
     result = evaluate_policy(actor, lambda s: make_pusht_env(obs_keys=("state", "block_pose"), history=2, seed=s),
                              [0, 1], n_action_steps=None, max_steps=5, num_envs=2)
     assert [e.steps for e in result.episodes] == [5, 5] and 0.0 <= result.score <= 1.0
+
+
+def test_beta_schedule_ends_in_noise():
+    for steps in (20, 50, 100, 1000):
+        base = DiffusionBaseline({"state": 2}, 2, history=1, horizon=1, num_steps=steps, hidden=8, depth=1)
+        alpha_bar = base.actor.module.alphas_cumprod[-1]
+        assert alpha_bar < 1e-3, (steps, float(alpha_bar))  # torchrl's fixed 1e-4..0.02 leaves 0.36 at 100 steps
+    with pytest.raises(ValueError, match="beta_start"):
+        DiffusionBaseline({"state": 2}, 2, history=1, horizon=1, beta_start=0.5, beta_end=0.1)

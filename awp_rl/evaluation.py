@@ -539,9 +539,12 @@ def adaol_method(policy, name: str = "AWP(ol)", *, adapt_trials: int | None = No
         raise TypeError(f"adaol_method needs an AdaWorldPolicy, got {type(policy).__name__}")
 
     def evaluate(env_factory, seeds, *, n_action_steps, max_steps, num_steps=None, success_key="is_success",
-                 method=name, domain=None, demo_seeds=None, **_ignored):
+                 score_key=None, method=name, domain=None, demo_seeds=None, **_ignored):
         from awp_rl.collectors.protocol import run_adaol_protocol
 
+        if score_key is not None:
+            raise ValueError(f"{name}: the AdaOL protocol scores episodes by their maximum reward; score_key="
+                             f"{score_key!r} is not supported there (the other rows would be scored differently)")
         seeds = check_eval_seeds(seeds, demo_seeds)
         n_adapt = len(seeds) // 2 if adapt_trials is None else int(adapt_trials)
         target = copy.deepcopy(policy) if copy_policy else policy

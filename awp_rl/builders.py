@@ -525,14 +525,24 @@ def eval_seeds(cfg: Any) -> list[int]:
 
 
 def make_methods(cfg: Any, policy) -> dict[str, Any]:
-    """The rows of the results table for a trained ``policy``: ``AWP`` and, for each
-    ``eval.ablation_steps`` entry ``n``, ``AWP (n steps)`` (the sampling-steps ablation)."""
-    from awp_rl.evaluation import Method
+    """The rows of the results table for a trained ``policy``: ``AWP``, for each
+    ``eval.ablation_steps`` entry ``n`` an ``AWP (n steps)`` row (the sampling-steps ablation), and
+    with ``eval.adaol.enabled`` the ``AWP(ol)`` row (:func:`awp_rl.evaluation.adaol_method`;
+    ``eval.adaol.hook``: the :class:`~awp_rl.collectors.adaol.AdaOLHook` arguments)."""
+    from awp_rl.evaluation import Method, adaol_method
 
     cfg = as_config(cfg)
     methods: dict[str, Any] = {"AWP": Method("AWP", policy=policy, num_steps=_get(cfg, "eval.num_steps", None))}
     for n in _get(cfg, "eval.ablation_steps", []) or []:
         methods[f"AWP ({int(n)} steps)"] = Method(f"AWP ({int(n)} steps)", policy=policy, num_steps=int(n))
+    if _get(cfg, "eval.adaol.enabled", False):
+        # the paper's protocol per domain on a copy of the pre-trained policy: the first
+        # adapt_fraction of the seeds adapt online (LoRA, mode-II loss), the rest run frozen
+        n = int(_get(cfg, "eval.n_episodes", 20))
+        methods["AWP(ol)"] = adaol_method(
+            policy, adapt_trials=int(round(float(_get(cfg, "eval.adaol.adapt_fraction", 0.5)) * n)),
+            hook_kwargs=_plain(_get(cfg, "eval.adaol.hook", {})) or {})
+        methods["AWP(ol)"].num_steps = _get(cfg, "eval.num_steps", None)
     return methods
 
 
@@ -557,9 +567,11 @@ def run_evaluation(cfg: Any, methods: Mapping[str, Any], *, progress: bool = Tru
     )
 
 
-def write_report(cfg: Any, rows, meta: Mapping[str, Any] | None = None) -> dict[str, Path]:
+def write_report(cfg: Any, rows, meta: Mapping[str, Any] | None = None,
+                 adaol_trials: Mapping[str, list] | None = None) -> dict[str, Path]:
     """``<results_dir>/<name>.md`` (the table in the paper's layout) and ``.json`` (every episode),
-    plus ``<name>_scores.png`` when matplotlib is installed. ``meta`` gets the resolved config."""
+    plus ``<name>_scores.png`` (and ``<name>_adaol.png``: discrepancy and score over the AdaOL
+    trials) when matplotlib is installed. ``meta`` gets the resolved config."""
     from awp_rl.results import plot_scores, write_results
 
     cfg = as_config(cfg)
@@ -569,6 +581,11 @@ def write_report(cfg: Any, rows, meta: Mapping[str, Any] | None = None) -> dict[
     paths = write_results(rows, out, name=name, title=f"{_task(cfg)} — {name}", meta=meta)
     try:
         paths["plot"] = plot_scores(rows, out / f"{name}_scores.png", title=f"{_task(cfg)} — {name}")
+        if adaol_trials:
+            from awp_rl.results import plot_adaol_trials
+
+            paths["adaol_plot"] = plot_adaol_trials(adaol_trials, out / f"{name}_adaol.png",
+                                                    title=f"AdaOL trials — {name}")
     except ImportError:  # matplotlib (extra "plots") not installed: the table and JSON are enough
         pass
     return paths
@@ -639,13 +656,15 @@ def run_recipe(cfg: Any) -> dict[str, Any]:
     result: dict[str, Any] = {}
     if info.is_main:
         t = time.perf_counter()
-        rows = run_evaluation(cfg, make_methods(cfg, trainer.eval_policy.cpu()), progress=True)
+        methods = make_methods(cfg, trainer.eval_policy.cpu())
+        rows = run_evaluation(cfg, methods, progress=True)
         timings["eval_s"] = time.perf_counter() - t
         timings["total_s"] = time.perf_counter() - t_start
         meta = {"timings_s": timings, "demo_steps": len(storage), "parameters": policy.parameter_counts(),
                 "train": {"steps": summary.steps, "start_step": summary.start_step, "final_loss": summary.final_loss,
                           "samples_per_s": summary.samples_per_second, "world_size": info.world_size}}
-        paths = write_report(cfg, rows, meta)
+        trials = {r.domain: r.result.info["trials"] for r in rows if r.method == "AWP(ol)" and "trials" in r.result.info}
+        paths = write_report(cfg, rows, meta, adaol_trials=trials)
         print(f"\n{results_table(rows, sem=True)}\n", flush=True)
         print(f"[done] {timings['total_s'] / 60:.1f} min; table: {paths['md']}", flush=True)
         result = {"rows": [r.to_dict() for r in rows], "timings_s": timings}

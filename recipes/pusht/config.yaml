@@ -75,6 +75,10 @@ eval:
   random_baseline: true
   score_key: null          # null: the reward (PushT score = mean of per-episode max reward)
   ablation_steps: []       # extra rows with these sampler steps, e.g. [2, 5, 20]
+  adaol:                   # the AWP(ol) row: paper protocol (first half of the seeds adapt, the rest frozen)
+    enabled: false
+    adapt_fraction: 0.5
+    hook: {lr: 1.0e-4, updates_per_sample: 2, lora: {rank: 16, layers: 4}}   # paper: lr 5e-7 at 2B; layers capped at the depth
 
 logger:
   backend: csv             # csv | tensorboard | wandb | none

@@ -157,11 +157,12 @@ def fusion_attention(kind: str):
     import types
 
     from awp_rl.modules import fusion
-    from awp_rl.modules.blocks import attention
 
     if kind == "sdpa" or getattr(fusion.F, "_awp_preview", False):
         yield
         return
+    from awp_rl.modules.blocks import attention
+
     shim = types.SimpleNamespace(_awp_preview=True,
                                  scaled_dot_product_attention=lambda q, k, v, attn_mask=None: attention(q, k, v, attn_mask))
     original, fusion.F = fusion.F, shim
@@ -210,13 +211,15 @@ def machine_line(threads: int) -> str:
 def make_policy(preset: str = "small", *, image_size: int = 64, patch: int = 8, views: int = 1,
                 history: int | None = None, future_frames: int | None = None, horizon: int | None = None,
                 frame_stride: int | None = None, with_force: bool = False, known_attends_known: bool = False,
-                num_steps: int = 10, seed: int = 0, fusion: str = "mmsa", dtype: torch.dtype | None = None):
+                num_steps: int = 10, seed: int = 0, fusion: str = "mmsa", dtype: torch.dtype | None = None,
+                depth: int | None = None, with_world_model: bool = True, with_action: bool = True):
     """An :class:`~awp_rl.modules.AdaWorldPolicy` of a preset with the PushT recipe's defaults
     (``recipes/pusht/config.yaml``: 64² frames, pixel-patch tokenizer of patch 8, T_c 2, T_a 16,
-    T_f 2, k 4), any of them overridable."""
+    T_f 2, k 4), any of them overridable; ``depth`` keeps only that many blocks per stream (a
+    slice of a wide preset, e.g. ``paper`` with 2 blocks)."""
     from dataclasses import replace
 
-    from awp_rl.modules import AdaWorldPolicy, PixelPatchTokenizer
+    from awp_rl.modules import ActionExpert, AdaWorldPolicy, ForcePredictor, PixelPatchTokenizer, WorldModel
     from awp_rl.modules.config import Horizons, preset as preset_sizes
 
     if image_size % (patch * 2):
@@ -233,9 +236,16 @@ def make_policy(preset: str = "small", *, image_size: int = 64, patch: int = 8, 
 
         keys = AWPKeys(views=tuple(["pixels"] + [f"pixels_{i}" for i in range(1, views)]))
     torch.manual_seed(seed)
-    policy = AdaWorldPolicy.from_preset(preset, tokenizer=tokenizer, action_dim=2, state_dim=2, with_force=with_force,
-                                        horizons=horizons, known_attends_known=known_attends_known,
-                                        num_steps=num_steps, fusion=fusion, keys=keys)
+    sizes = preset_sizes(preset, latent_channels=tokenizer.latent_channels, action_dim=2, state_dim=2)
+    cut = (lambda c: replace(c, depth=depth)) if depth is not None else (lambda c: c)
+    if with_force and sizes.force_predictor is None:
+        raise ValueError(f"preset {preset!r} has no force predictor")
+    policy = AdaWorldPolicy(
+        world_model=WorldModel(cut(sizes.world_model)) if with_world_model else None,
+        action_expert=ActionExpert(cut(sizes.action_expert)) if with_action else None,
+        force_predictor=ForcePredictor(cut(sizes.force_predictor)) if with_force else None,
+        tokenizer=tokenizer, horizons=horizons, known_attends_known=known_attends_known, num_steps=num_steps,
+        fusion=fusion, keys=keys)
     if dtype is not None:
         policy.to(dtype)
     return policy
@@ -270,8 +280,10 @@ def token_counts(policy, image_size: int) -> dict[str, int]:
         cfg = policy.net("world_model").cfg
         side = image_size // policy.tokenizer.spatial_factor
         per_frame = (side // cfg.patch_size[1]) * (side // cfg.patch_size[2]) * len(policy.keys.views)
-        out["wm_known"] = per_frame * h.history
-        out["wm_future"] = per_frame * policy._future_latent_frames(None)
+        tf = getattr(policy.tokenizer, "temporal_factor", 1)
+        latent_frames = lambda n: n if tf == 1 else 1 + (n - 1) // tf  # causal temporal compression
+        out["wm_known"] = per_frame * latent_frames(h.history)
+        out["wm_future"] = per_frame * latent_frames(h.future_frames)
     if policy.has("action"):
         out["action"] = h.horizon
     if policy.has("force"):

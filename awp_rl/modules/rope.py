@@ -6,6 +6,8 @@ angles are laid out ``cat([t, h, w] * 2)`` and applied with non-interleaved rota
 """
 from __future__ import annotations
 
+import functools
+
 import torch
 
 
@@ -15,17 +17,37 @@ def _axis_freqs(dim: int, ratio: float, device=None) -> torch.Tensor:
     return 1.0 / theta**exponents  # [dim // 2], float32 as Cosmos computes it
 
 
+def _cached(fn):
+    """Memoise a table builder (the streams ask for the same tables at every denoising step).
+
+    The tables are shared: treat them as read-only. They are built outside inference mode so that
+    a table first made under ``torch.inference_mode`` can still be saved for a later backward."""
+    memo = functools.lru_cache(maxsize=64)(fn)
+
+    @functools.wraps(fn)
+    def wrapper(*args, **kwargs):
+        kwargs["device"] = torch.device(kwargs["device"]) if kwargs.get("device") is not None else None
+        with torch.inference_mode(False):
+            return memo(*args, **kwargs)
+
+    wrapper.cache_clear = memo.cache_clear
+    return wrapper
+
+
+@_cached
 def rope_1d(n: int, head_dim: int, offset: int = 0, device=None) -> tuple[torch.Tensor, torch.Tensor]:
-    """cos, sin of shape ``[n, head_dim]`` for positions ``offset .. offset + n - 1``."""
+    """cos, sin of shape ``[n, head_dim]`` for positions ``offset .. offset + n - 1`` (cached, read-only)."""
     pos = torch.arange(offset, offset + n, device=device, dtype=torch.float32)
     freqs = torch.outer(pos, _axis_freqs(head_dim, 1.0, device))  # [n, hd/2]
     angles = torch.cat([freqs, freqs], dim=-1)
     return angles.cos(), angles.sin()
 
 
+@_cached
 def rope_3d(t: int, h: int, w: int, head_dim: int, ratios=(1.0, 1.0, 1.0),
             device=None) -> tuple[torch.Tensor, torch.Tensor]:
-    """cos, sin of shape ``[t * h * w, head_dim]`` over a (t, h, w) grid, tokens ordered t-major."""
+    """cos, sin of shape ``[t * h * w, head_dim]`` over a (t, h, w) grid, tokens ordered t-major
+    (cached, read-only)."""
     dim_h = head_dim // 6 * 2
     dim_w = dim_h
     dim_t = head_dim - dim_h - dim_w

@@ -125,6 +125,27 @@ class StreamNet(nn.Module):
         return twin
 
 
+def uniform_groups(t: torch.Tensor, known: torch.Tensor) -> torch.Tensor:
+    """Per-token flow times ``t`` [B, N] -> ``[B, 1]`` (one conditioning group per sample) when every
+    token of each sample is of one kind (all known or all targets) and has one time; else ``t``.
+
+    A sequence stream gives each token its own group; in mode I (all action tokens targets at the
+    sample's t) and mode II (all known) the groups are identical, so computing the adaLN
+    modulation once per sample instead of once per token gives the same result with T_a times
+    less modulation work. The choice depends only on the mask, so it is the same at every
+    denoising step.
+
+    >>> import torch
+    >>> uniform_groups(torch.full((2, 5), 0.3), torch.zeros(2, 5, dtype=torch.bool)).shape
+    torch.Size([2, 1])
+    >>> uniform_groups(torch.rand(2, 5), torch.tensor([[1, 1, 0, 0, 0]] * 2).bool()).shape
+    torch.Size([2, 5])
+    """
+    if t.shape[1] > 1 and bool((known == known[:, :1]).all()) and bool((t == t[:, :1]).all()):
+        return t[:, :1]
+    return t
+
+
 class SequenceStreamNet(StreamNet):
     """A stream over a 1-D token sequence ``x`` [B, N, F] (one token per action or force step).
 
@@ -152,7 +173,7 @@ class SequenceStreamNet(StreamNet):
         tokens = self.x_embedder(torch.cat([x, known.unsqueeze(-1).to(x.dtype)], dim=-1))  # [B, N, F+1] -> [B, N, D]
         tokens = tokens + self.pos_embed[:n].to(tokens.dtype)
         context, pooled = self._text(text)
-        emb, adaln_lora = self.conditioning(t, state, pooled)
+        emb, adaln_lora = self.conditioning(uniform_groups(t, known), state, pooled)
         rope = rope_1d(n, self.cfg.head_dim, device=x.device)
         return StreamTokens(tokens, emb, adaln_lora, rope, known, context, (n,))
 

@@ -542,16 +542,13 @@ def adaol_method(policy, name: str = "AWP(ol)", *, adapt_trials: int | None = No
                  score_key=None, method=name, domain=None, demo_seeds=None, **_ignored):
         from awp_rl.collectors.protocol import run_adaol_protocol
 
-        if score_key is not None:
-            raise ValueError(f"{name}: the AdaOL protocol scores episodes by their maximum reward; score_key="
-                             f"{score_key!r} is not supported there (the other rows would be scored differently)")
         seeds = check_eval_seeds(seeds, demo_seeds)
         n_adapt = len(seeds) // 2 if adapt_trials is None else int(adapt_trials)
         target = copy.deepcopy(policy) if copy_policy else policy
         start = time.perf_counter()
         out = run_adaol_protocol(target, env_factory, trials=len(seeds), adapt_trials=n_adapt, seeds=seeds,
                                  n_action_steps=int(n_action_steps), max_steps=int(max_steps), num_steps=num_steps,
-                                 success_key=success_key, domain=domain, **protocol_kwargs)
+                                 success_key=success_key, score_key=score_key, domain=domain, **protocol_kwargs)
         return protocol_to_eval_result(out, time.perf_counter() - start, method=method, domain=domain,
                                        n_action_steps=int(n_action_steps), max_steps=int(max_steps),
                                        num_steps=int(num_steps or policy.num_steps), adapt_trials=n_adapt)

@@ -94,3 +94,37 @@ def test_rejects_bad_arguments():
         run_adaol_protocol(policy, factory, trials=2, adapt_trials=3, n_action_steps=4)
     with pytest.raises(ValueError, match="seeds"):
         run_adaol_protocol(policy, factory, trials=2, adapt_trials=1, seeds=[1], n_action_steps=4)
+
+
+def test_score_key_scores_by_that_entry():
+    """``score_key`` makes a trial's score the maximum of that entry (the contact task's coverage),
+    not of the reward; with it unset, the score is the maximum reward."""
+    from awp_rl.collectors.adaol import AdaOLHook
+
+    policy = _square_policy()
+    hook = AdaOLHook(policy, **HOOK)
+
+    def factory(seed):
+        from torchrl.envs.transforms import Transform
+
+        class AddScore(Transform):
+            def _step(self, td, next_td):
+                return next_td.set("coverage", next_td["reward"] + 10.0)
+
+            def _reset(self, td, td_reset):
+                return td_reset.set("coverage", torch.zeros(1))
+
+            def transform_observation_spec(self, spec):
+                from torchrl.data import Unbounded
+
+                spec["coverage"] = Unbounded(shape=(1,), device=spec.device)
+                return spec
+
+        env = make_square_env("B", seed=seed, max_steps=100)
+        env.append_transform(AddScore())
+        return env
+
+    kwargs = dict(trials=1, adapt_trials=0, seeds=[3], n_action_steps=8, max_steps=16, hook=hook)
+    by_reward = run_adaol_protocol(policy, factory, **kwargs).trials[0]
+    by_score = run_adaol_protocol(policy, factory, score_key="coverage", **kwargs).trials[0]
+    assert by_score.score == pytest.approx(by_reward.score + 10.0)

@@ -145,7 +145,7 @@ class ProtocolResult:
 
 
 def _run_trial(env: EnvBase, actor, hook: AdaOLHook, n_action_steps: int, max_steps: int, reward_key: NestedKey,
-               success_key: NestedKey) -> dict[str, Any]:
+               success_key: NestedKey, score_key: NestedKey | None = None) -> dict[str, Any]:
     td = env.reset()
     chunk: list[TensorDictBase] = []
     score, total, success, steps = -math.inf, 0.0, bool(td.get(success_key, torch.zeros(1)).any()), 0
@@ -154,7 +154,8 @@ def _run_trial(env: EnvBase, actor, hook: AdaOLHook, n_action_steps: int, max_st
         td = env.step(actor(td))
         steps += 1
         reward = float(td.get(("next", reward_key)).sum())
-        score, total = max(score, reward), total + reward
+        value = reward if score_key is None else float(td.get(("next", score_key)).float().max())
+        score, total = max(score, value), total + reward
         success = success or bool(td.get(("next", success_key)).any())
         chunk.append(td.copy())
         done = bool(td.get(("next", "done")).any())
@@ -177,7 +178,7 @@ def run_adaol_protocol(policy: AdaWorldPolicy, env_factory: Callable[[int], EnvB
                        adapt_trials: int = 15, seeds: Iterable[int] | None = None, n_action_steps: int,
                        max_steps: int = 300, hook: AdaOLHook | None = None, hook_kwargs: dict | None = None,
                        num_steps: int | None = None, actor_seed: int = 0, reward_key: NestedKey = "reward",
-                       success_key: NestedKey = "is_success", progress: Callable[[TrialRecord], None] | None = None,
+                       success_key: NestedKey = "is_success", score_key: NestedKey | None = None, progress: Callable[[TrialRecord], None] | None = None,
                        **info) -> ProtocolResult:
     """Run the adapt-then-frozen protocol on one task × domain.
 
@@ -193,6 +194,8 @@ def run_adaol_protocol(policy: AdaWorldPolicy, env_factory: Callable[[int], EnvB
         num_steps: Euler steps per plan (``None``: the policy's).
         actor_seed: seeds the planner's noise (trial ``i`` uses ``actor_seed + i``).
         reward_key, success_key: env keys of the reward and the success flag.
+        score_key: entry whose per-trial maximum is the score (``None``: the reward; the contact
+            task uses ``"coverage"``).
         progress: called with each finished :class:`TrialRecord`.
         **info: stored in :attr:`ProtocolResult.info` (task, domain ...).
 
@@ -237,7 +240,8 @@ def run_adaol_protocol(policy: AdaWorldPolicy, env_factory: Callable[[int], EnvB
                                      generator=torch.Generator().manual_seed(int(actor_seed) + i))
             t0 = time.perf_counter()
             try:
-                out = _run_trial(env, actor, hook, n_action_steps, int(max_steps), reward_key, success_key)
+                out = _run_trial(env, actor, hook, n_action_steps, int(max_steps), reward_key, success_key,
+                                 score_key)
             finally:
                 env.close()
             record = TrialRecord(trial=i + 1, seed=seed, phase=phase, adapt=phase == "adapt",

@@ -117,6 +117,7 @@ def worker(cfg: dict) -> dict:
         t = torch.full((b,), 0.5)
         out["uncached_step"] = C.timeit(lambda: policy.velocity(flow, t, p.state, p.text), repeats=args.repeats,
                                         warmup=1).__dict__
+        out["uncached_gflop"] = C.count_flops(lambda: policy.velocity(flow, t, p.state, p.text)) / 1e9
         one = C.timeit(lambda: policy.sample(flow, p.state, p.text, num_steps=1), repeats=args.repeats, warmup=1)
         two = C.timeit(lambda: policy.sample(flow, p.state, p.text, num_steps=2), repeats=args.repeats, warmup=0)
         out["cached_1step"], out["cached_2steps"] = one.__dict__, two.__dict__
@@ -136,6 +137,8 @@ def worker(cfg: dict) -> dict:
 
     out["adaol_update"] = C.timeit(update, repeats=args.repeats, warmup=1).__dict__
     out["maxrss_update_mib"] = C.maxrss_mib()
+    del policy, loss_fn, opt
+    out["peak_tflops"] = C.peak_tflops(C.matmul_peak(torch.bfloat16, (2048, 4096)), args.clock)[0]
     return out
 
 
@@ -195,6 +198,10 @@ def main(argv=None) -> None:
           f"{r['lora_params']:,} of {r['total_params']:,} parameters ({100 * r['lora_params'] / r['total_params']:.3f} %)")
     print(f"tokens per sample: {r['tokens']} (mode I: known world-model tokens + action/force targets; mode II "
           f"adds the future world-model tokens)")
+    tflops = r["uncached_gflop"] / 1e3 / sec(r, "uncached_step")
+    print(f"uncached step at {depths[-1]} blocks: {r['uncached_gflop']:.0f} GFLOP (FlopCounterMode) -> {tflops:.2f} "
+          f"TFLOP/s = {100 * tflops / r['peak_tflops']:.0f} % of the bf16 matmul peak measured in the worker "
+          f"({r['peak_tflops']:.2f} TFLOP/s)")
     peak = fig[PAPER_DEPTH]["peak update"]
     how = "measured" if PAPER_DEPTH in results else "extrapolated"
     print(f"2B-scale AdaOL fits 24 GiB: {'yes' if peak < 24 else 'no'} (peak {peak:.1f} GiB, {how}, this preset and "

@@ -19,7 +19,8 @@ size (``getrusage`` ru_maxrss) over the warm-up step and the timed steps, minus 
 size after building the model and the batch — activations, gradients, AdamW state and the
 allocator's slack; "model" is parameter bytes (fp32). The last column is the local growth
 exponent d log(time) / d log(x) between consecutive rows of a sweep (x = tokens per sample, or
-parameters): 1 = linear.
+parameters): 1 = linear, below 1 where a fixed per-step cost still dominates; under each table a
+least-squares line (fixed cost + cost per token or per parameter) for time and memory.
 """
 from __future__ import annotations
 
@@ -76,6 +77,16 @@ def worker(cfg: dict) -> dict:
             "tokens_per_sample": sum(counts.values())}
 
 
+def _line(points):
+    """Least-squares (intercept, slope) of y over x."""
+    n = len(points)
+    mx = sum(x for x, _ in points) / n
+    my = sum(y for _, y in points) / n
+    sxx = sum((x - mx) ** 2 for x, _ in points)
+    slope = sum((x - mx) * (y - my) for x, y in points) / sxx if sxx else 0.0
+    return my - slope * mx, slope
+
+
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sweeps", nargs="+", default=list(SWEEPS), choices=list(SWEEPS))
@@ -91,7 +102,7 @@ def main(argv=None) -> None:
         return
     print(C.machine_line(args.threads))
     for sweep in args.sweeps:
-        rows, prev = [], None
+        rows, prev, points = [], None, []
         for cfg in SWEEPS[sweep]:
             cfg = {k: (args.paper_depth if v == "paper_depth" else v) for k, v in cfg.items()}
             r = C.run_in_subprocess(__file__, {**cfg, "threads": args.threads, "batch": args.batch,
@@ -99,6 +110,7 @@ def main(argv=None) -> None:
             x = r["params"] if sweep == "params" else r["tokens_per_sample"]
             slope = "" if prev is None else f"{math.log(r['seconds'] / prev[1]) / math.log(x / prev[0]):.2f}"
             prev = (x, r["seconds"])
+            points.append((x, r["seconds"], r["step_peak_mib"]))
             label = ", ".join(f"{k}={v}" for k, v in cfg.items())
             rows.append([label, r["tokens_per_sample"], r["params"] / 1e6, r["gflop"], r["seconds"],
                          args.batch / r["seconds"], r["step_peak_mib"], r["params"] * 4 / 2**20, slope])
@@ -106,6 +118,11 @@ def main(argv=None) -> None:
                    "step peak MiB", "model MiB", "time exponent"]
         print()
         print(C.table(headers, rows, title=f"sweep '{sweep}': bf16 training step, batch {args.batch}"))
+        unit = "M parameters" if sweep == "params" else "tokens/sample"
+        scale = 1e6 if sweep == "params" else 1.0
+        (a, b), (c, d) = (_line([(x / scale, y[i]) for x, *y in points]) for i in (0, 1))
+        print(f"least-squares lines: step = {a:.3f} s + {1e3 * b:.2f} ms per {unit.split('/')[0].rstrip('s')} "
+              f"({unit}); step peak = {c:.0f} MiB + {d:.2f} MiB per {unit.split('/')[0].rstrip('s')}")
 
 
 if __name__ == "__main__":

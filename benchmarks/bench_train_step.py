@@ -2,6 +2,7 @@
 
     python benchmarks/bench_train_step.py                       # tiny and small, batch 32, 2 threads
     python benchmarks/bench_train_step.py --threads 1 --clock cpu --batch 64
+    python benchmarks/bench_train_step.py --presets small paper --paper-depth 2   # + a paper-width slice
 
 For each preset and precision: samples/s, achieved TFLOP/s and its ratio to this machine's bf16
 matmul peak, measured in the same process before and after the steps (best of both; the larger
@@ -29,8 +30,10 @@ import _common as C  # noqa: E402
 def build_step(preset: str, batch: int, bf16: bool, args):
     from awp_rl.objectives.awp_loss import AWPLoss
 
+    wide = preset in ("paper", "paper_sim")
     policy = C.make_policy(preset, image_size=args.image_size, patch=args.patch, history=args.history,
-                           future_frames=args.future_frames, with_force=args.force)
+                           future_frames=args.future_frames, horizon=16, with_force=args.force,
+                           depth=args.paper_depth if wide else None)
     td = C.make_batch(policy, batch, args.image_size)
     gen = torch.Generator()
     loss_fn = AWPLoss(policy, p_action=args.p_action, generator=gen)
@@ -58,6 +61,8 @@ def main(argv=None) -> None:
     parser.add_argument("--history", type=int, default=2)
     parser.add_argument("--future-frames", type=int, default=2)
     parser.add_argument("--force", action="store_true", help="add the force predictor (contact recipe)")
+    parser.add_argument("--paper-depth", type=int, default=2,
+                        help="blocks per stream when a preset is paper/paper_sim (a paper-width slice)")
     parser.add_argument("--p-action", type=float, default=0.5)
     parser.add_argument("--fused-adamw", action=argparse.BooleanOptionalAction, default=True,
                         help="torch's fused CPU AdamW kernel (default) or the per-parameter loop")

@@ -83,19 +83,19 @@ def attention(q: torch.Tensor, k: torch.Tensor, v: torch.Tensor, mask: torch.Ten
 
     Same result as ``F.scaled_dot_product_attention`` (up to rounding), faster on CPU in bf16 for
     the short sequences of the ``tiny``/``small`` presets: there SDPA's flash kernel costs far more
-    than its FLOPs (its backward ran at ~2 % of the bf16 matmul peak at 48-80 tokens, measured in
-    ``benchmarks/bench_train_step.py``), while two AMX batched matmuls and a softmax do not.
+    than its FLOPs (its backward took ~23 % of a ``small`` bf16 training step at 48-80 tokens, see
+    ``benchmarks/README.md``), while two AMX batched matmuls and a softmax do not.
     Scores are rounded to bf16 before the fp32 softmax, as in autocast matmul attention on GPUs.
     Long sequences (score tensor > :data:`MATH_ATTENTION_MAX_SCORES` elements), fp32 inputs and
     other devices use SDPA.
 
     >>> import torch, torch.nn.functional as F
-    >>> q, k, v = torch.randn(3, 2, 4, 40, 16).unbind(0)
+    >>> q, k, v = torch.randn(3, 2, 4, 40, 16, generator=torch.Generator().manual_seed(0)).unbind(0)
     >>> ref = F.scaled_dot_product_attention(q, k, v)
     >>> bool(torch.equal(attention(q, k, v), ref))  # fp32: SDPA itself
     True
     >>> fast = attention(q.bfloat16(), k.bfloat16(), v.bfloat16())
-    >>> fast.dtype, bool((fast.float() - ref).abs().max() < 0.05)
+    >>> fast.dtype, bool((fast.float() - ref).abs().max() < 0.03)
     (torch.bfloat16, True)
     """
     reduced = q.dtype in (torch.bfloat16, torch.float16)

@@ -18,9 +18,9 @@ from __future__ import annotations
 from typing import Sequence
 
 import torch
-import torch.nn.functional as F
 from torch import nn
 
+from awp_rl.modules.blocks import attention
 from awp_rl.modules.stream import StreamTokens
 
 FUSIONS = ("mmsa", "cross_attention", "concat")
@@ -120,7 +120,7 @@ def run_blocks(block_lists: Sequence[nn.ModuleList], streams: Sequence[StreamTok
         if past_kv is not None:
             k = torch.cat([past_kv[layer][0], k], dim=2)
             v = torch.cat([past_kv[layer][1], v], dim=2)
-        o = F.scaled_dot_product_attention(q, k, v, attn_mask=mask)
+        o = attention(q, k, v, mask)  # SDPA, or matmul attention for short bf16 sequences on CPU
         outs = o.split(sizes, dim=2)
         xs = [blocks[layer].attention_output(x, o_i, p[3], s.emb, s.adaln_lora, s.context)
               for blocks, x, o_i, p, s in zip(block_lists, xs, outs, parts, streams)]

@@ -78,7 +78,8 @@ class WorldModelNet(StreamNet):
             chans.append(pad)
         xin = torch.cat(chans, dim=3)  # [B, V, T, C+2, h, w]
         patches = rearrange(xin, "b v (t r) c (h m) (w n) -> b v (t h w) (c r m n)", r=pt, m=ph, n=pw)
-        tokens = self.x_embedder(patches) + self.view_embed[:v, None, :]  # [B, V, T'h'w', D]
+        tokens = self.x_embedder(patches)
+        tokens = tokens + self.view_embed[:v, None, :].to(tokens.dtype)  # [B, V, T'h'w', D] (bf16 stays bf16 under autocast)
         tokens = tokens.flatten(1, 2)
         t_groups = t[:, :, ::pt].flatten(1)  # one flow time per latent (patch) frame: [B, V*T']
         context, pooled = self._text(text)

@@ -179,7 +179,7 @@ class AWPLoss(LossModule):
                 sel = sel & w
             sel = expand_mask(sel, x0).expand_as(x0)
             err = (v[name].float() - targets[name].float()).pow(2)
-            out[name] = err[sel].mean() if sel.any() else err.sum() * 0.0
+            out[name] = (err * sel).sum() / sel.sum().clamp_min(1)  # masked mean (0 without targets), no indexing
         return out
 
     def forward(self, tensordict: TensorDictBase) -> TensorDict:

@@ -140,38 +140,6 @@ def run_in_subprocess(script: str, config: dict, timeout: float = 900.0) -> dict
     return json.loads(proc.stdout.strip().splitlines()[-1])
 
 
-FUSION_ATTENTION = ("sdpa", "blocks")
-
-
-@contextlib.contextmanager
-def fusion_attention(kind: str):
-    """Which attention ``awp_rl.modules.fusion.run_blocks`` calls while the block runs.
-
-    ``"sdpa"``: the committed code (``F.scaled_dot_product_attention``). ``"blocks"``: a preview of
-    the change proposed for ``fusion.py`` (``run_blocks`` calling
-    :func:`awp_rl.modules.blocks.attention`), done here by swapping the ``F`` name that ``fusion``
-    uses for the duration of the block, so that the gain can be measured before the change lands.
-    Benchmarks only; the library never does this."""
-    if kind not in FUSION_ATTENTION:
-        raise ValueError(f"fusion attention must be one of {FUSION_ATTENTION}, got {kind!r}")
-    import types
-
-    from awp_rl.modules import fusion
-
-    if kind == "sdpa" or getattr(fusion.F, "_awp_preview", False):
-        yield
-        return
-    from awp_rl.modules.blocks import attention
-
-    shim = types.SimpleNamespace(_awp_preview=True,
-                                 scaled_dot_product_attention=lambda q, k, v, attn_mask=None: attention(q, k, v, attn_mask))
-    original, fusion.F = fusion.F, shim
-    try:
-        yield
-    finally:
-        fusion.F = original
-
-
 def table(headers: Sequence[str], rows: Iterable[Sequence[object]], title: str | None = None) -> str:
     """A markdown table (also readable in a terminal)."""
     rows = [[_fmt(c) for c in r] for r in rows]

@@ -64,8 +64,6 @@ def main(argv=None) -> None:
     parser.add_argument("--patch", type=int, default=8)
     parser.add_argument("--force", action="store_true", help="add the force predictor (contact recipe)")
     parser.add_argument("--n-action-steps", type=int, default=8)
-    parser.add_argument("--fusion-attention", choices=C.FUSION_ATTENTION, default="sdpa",
-                        help="attention inside fusion.run_blocks (see _common.fusion_attention)")
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--clock", choices=["wall", "cpu"], default="wall")
@@ -84,14 +82,12 @@ def main(argv=None) -> None:
         for dt in args.dtypes:
             for steps in args.steps:
                 fns = actors(policy, masked, td, steps, dt == "bf16")
-                with C.fusion_attention(args.fusion_attention):
-                    ms = {k: 1e3 * C.timeit(fn, repeats=args.repeats, warmup=1).clock(args.clock) for k, fn in fns.items()}
+                ms = {k: 1e3 * C.timeit(fn, repeats=args.repeats, warmup=1).clock(args.clock) for k, fn in fns.items()}
                 rows.append([history, dt, steps, ms["unmasked"], ms["masked"], ms["cached"], ms["masked"] / ms["cached"],
                              ms["unmasked"] / ms["cached"], 1e3 / ms["cached"], args.n_action_steps * 1e3 / ms["cached"]])
     headers = ["T_c", "dtype", "steps", "unmasked ms", "masked ms", "cached ms", "masked/cached", "unmasked/cached",
                "chunks/s", f"control Hz ({args.n_action_steps}/chunk)"]
-    print(C.table(headers, rows, title=f"mode-I latency per chunk, {args.preset}, batch 1, {args.clock} clock, "
-                                       f"fusion attention {args.fusion_attention}"))
+    print(C.table(headers, rows, title=f"mode-I latency per chunk, {args.preset}, batch 1, {args.clock} clock"))
     for history, counts in tokens.items():
         print(f"tokens per sample at T_c={history}: {counts}  (cached: {counts.get('wm_known', 0) + counts.get('force_known', 0)} "
               f"known tokens once per chunk, {counts['action']} action tokens per step)")

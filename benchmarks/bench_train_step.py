@@ -42,7 +42,7 @@ def build_step(preset: str, batch: int, bf16: bool, args):
 
     def step():
         gen.manual_seed(0)
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16), C.fusion_attention(args.fusion_attention):
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=bf16):
             total = C.total_loss(loss_fn(td))
         opt.zero_grad(set_to_none=True)
         total.backward()
@@ -66,9 +66,6 @@ def main(argv=None) -> None:
     parser.add_argument("--p-action", type=float, default=0.5)
     parser.add_argument("--fused-adamw", action=argparse.BooleanOptionalAction, default=True,
                         help="torch's fused CPU AdamW kernel (default) or the per-parameter loop")
-    parser.add_argument("--fusion-attention", choices=C.FUSION_ATTENTION, default="sdpa",
-                        help="attention inside fusion.run_blocks: sdpa (committed) or blocks (preview of the "
-                             "proposed fusion.py change, see _common.fusion_attention)")
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--clock", choices=["wall", "cpu"], default="wall",
@@ -104,8 +101,7 @@ def main(argv=None) -> None:
     table_rows = [[p, dt, b, f"{m:.1f}", g, s, sps, tf, f"{100 * tf / peak:.1f}", w, c]
                   for p, dt, b, _, m, g, s, sps, tf, w, c in rows]
     print(C.table(headers, table_rows, title=f"AWPLoss fwd+bwd+AdamW (fused={args.fused_adamw}), {args.image_size}² frames, "
-                                             f"patch {args.patch}, p_action {args.p_action}, "
-                                             f"fusion attention {args.fusion_attention}"))
+                                             f"patch {args.patch}, p_action {args.p_action}"))
     print("tokens per sample:", {p: c for p, _, _, c, *_ in rows[:: max(1, len(args.dtypes) * len(args.batch))]})
 
 

@@ -484,17 +484,20 @@ class AdaWorldPolicy(TensorDictModuleBase):
         cache = run_blocks([block_lists[i] for i in with_known], known_sts,
                            owner_mask(k_own, k_own, fusion, torch.ones_like(k_own)), return_kv=True)[1]
 
+        active_names = [names[i] for i in active]
+
         def velocity(f: Flow, t: torch.Tensor) -> dict[str, torch.Tensor]:
-            names_t, sts_t, own_t, _ = self._tokens(f, t, state, text)
-            tgt = [select_groups(sts_t[i], target_idx[i]) for i in active]
+            # only the streams with targets are embedded and decoded; a known-only stream's velocity is unused
+            names_t, sts_t, own_t, _ = self._tokens({n: f[n] for n in active_names}, t, state, text)
+            tgt = [select_groups(st, target_idx[i]) for i, st in zip(active, sts_t)]
             q_own = torch.cat([torch.full((s.tokens.shape[1],), i) for i, s in zip(active, tgt)])
             mask = owner_mask(q_own, torch.cat([k_own, q_own]), fusion,
                               torch.cat([torch.ones_like(k_own), torch.zeros_like(q_own)]))
             outs_t = run_blocks([block_lists[i] for i in active], tgt, mask, past_kv=cache)
-            outs = [torch.zeros_like(s.tokens) for s in sts_t]  # known groups: velocity unused
-            for i, o in zip(active, outs_t):
-                outs[i] = scatter_groups(outs[i], target_idx[i], o, sts_t[i])
-            return self._heads(names_t, outs, own_t)
+            outs = [scatter_groups(torch.zeros_like(st.tokens), target_idx[i], o, st)  # known groups: unused
+                    for i, st, o in zip(active, sts_t, outs_t)]
+            v = self._heads(names_t, outs, own_t)
+            return {n: v[n] if n in v else torch.zeros_like(f[n][0]) for n in f}
 
         return velocity
 

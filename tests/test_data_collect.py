@@ -173,3 +173,23 @@ def test_float_pixels_are_rejected(tmp_path):
 
     with pytest.raises(TypeError, match="uint8"):
         collect_demonstrations(FloatPixels, expert, 1, tmp_path / "d", seeds=0, progress=False)
+
+
+def test_a_second_live_collection_into_the_same_path_is_refused(tmp_path):
+    """Two processes collecting into one path would overwrite each other's episodes: the second is
+    refused while the first (here: the parent process) is alive; a lock left by a dead process is
+    taken over."""
+    import os
+    import subprocess
+    import sys
+
+    path = tmp_path / "demos"
+    lock = tmp_path / "demos.lock"
+    lock.write_text(str(os.getppid()))
+    with pytest.raises(RuntimeError, match=r"being collected by process \d+"):
+        collect_demonstrations(CountingPixelEnv, expert, 2, path, seeds=0, progress=False)
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    lock.write_text(str(dead.pid))
+    storage = collect_demonstrations(CountingPixelEnv, expert, 2, path, seeds=0, progress=False)
+    assert len(storage) == 3 + 4 and not lock.exists()

@@ -97,6 +97,16 @@ def collect_demonstrations(
                 "pass overwrite=True to replace it"
             )
 
+    lock = _lock(path)  # two collections into one path would overwrite each other's episodes
+    try:
+        return _collect(path, env_factory, expert_fn, n_episodes, seeds, request, progress, resume, env_kwargs,
+                        max_steps)
+    finally:
+        lock.unlink(missing_ok=True)
+
+
+def _collect(path: Path, env_factory, expert_fn, n_episodes, seeds, request, progress, resume, env_kwargs,
+             max_steps) -> TensorStorage:
     partial = path.with_name(f"{path.name}.partial")
     episodes_dir = partial / _EPISODES
     if partial.exists():
@@ -146,6 +156,40 @@ def load_demonstrations(path: str | os.PathLike, in_memory: bool = False) -> Ten
     ``in_memory=True`` reads it into RAM once (faster random window reads for datasets that fit).
     """
     return read_steps(path, in_memory=in_memory)
+
+
+def _lock(path: Path) -> Path:
+    """Claim ``path`` for this process (``<path>.lock`` holds its pid); refuse while another live
+    process collects into it; a lock left by a dead process is taken over."""
+    lock = path.with_name(f"{path.name}.lock")
+    lock.parent.mkdir(parents=True, exist_ok=True)
+    for _ in range(2):
+        try:
+            fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+        except FileExistsError:
+            try:
+                pid = int(lock.read_text() or 0)
+            except (OSError, ValueError):
+                pid = 0
+            if pid and pid != os.getpid() and _alive(pid):
+                raise RuntimeError(f"{path} is being collected by process {pid} (lock {lock}); "
+                                   "wait for it or collect into another path") from None
+            lock.unlink(missing_ok=True)  # stale: its process is gone
+            continue
+        with os.fdopen(fd, "w") as f:
+            f.write(str(os.getpid()))
+        return lock
+    raise RuntimeError(f"could not claim {lock}")
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
 
 
 def _episode_name(i: int) -> str:

@@ -23,15 +23,6 @@ from awp_rl.objectives import AWPLoss
 SIZE = 16
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """One intra-op thread: on a shared 2-core machine more threads only contend (tiny ops)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 class SquareWorld(EnvBase):
     """A Gaussian blob at ``state`` in [0,1]², moved by ``0.08 * action`` (action in [-1,1]²).
 

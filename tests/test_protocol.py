@@ -11,15 +11,6 @@ from awp_rl.modules.lora import lora_parameters
 from test_adaol import _square_policy, make_square_env
 
 
-@pytest.fixture(autouse=True)
-def _one_thread():
-    """One intra-op thread: on a shared 2-core machine more threads only contend (tiny ops)."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
 def _pusht_factory(seed):
     from awp_rl.envs import make_pusht_env
 

@@ -54,7 +54,7 @@ __all__ = [
     "TASKS", "as_config", "task_dims", "make_env", "make_env_factory", "make_expert", "make_dataset",
     "make_normalizers", "make_sampler", "make_tokenizer", "make_policy", "make_loss", "make_optimizer",
     "make_scheduler", "ConstantThenLinear", "make_trainer", "make_trained_tokenizer", "make_domains", "eval_seeds",
-    "make_methods", "run_evaluation", "write_report", "output_dir", "run_recipe",
+    "make_diffusion_baseline", "make_methods", "run_evaluation", "write_report", "output_dir", "run_recipe",
 ]
 
 TASKS = ("pusht", "contact")
@@ -524,11 +524,38 @@ def eval_seeds(cfg: Any) -> list[int]:
     return seeds
 
 
-def make_methods(cfg: Any, policy) -> dict[str, Any]:
+def make_diffusion_baseline(cfg: Any, storage, *, progress: bool = False):
+    """torchrl's ``DiffusionActor`` on low-dim observations (:mod:`awp_rl.baselines`), trained on the
+    same windows as AWP for ``baselines.diffusion_actor.steps`` steps: the external reference row.
+
+    Observations: PushT ``state`` (with ``env.block_pose_in_state``; else ``state`` + ``block_pose``,
+    which the demonstrations must then hold), contact ``state`` + ``force``.
+    """
+    from awp_rl.baselines import make_diffusion_baseline as _make, train_diffusion_baseline
+
+    cfg = as_config(cfg)
+    h = _horizons(cfg)
+    if _task(cfg) == "contact":
+        obs_keys = ("state", "force")
+    else:
+        obs_keys = ("state",) if _get(cfg, "env.block_pose_in_state", False) else ("state", "block_pose")
+    opts = _plain(_get(cfg, "baselines.diffusion_actor", {})) or {}
+    kwargs = {k: opts[k] for k in ("num_steps", "hidden", "depth") if k in opts}
+    torch.manual_seed(int(_get(cfg, "seed", 0)))
+    baseline = _make(storage, history=h.history, horizon=h.horizon, obs_keys=obs_keys, **kwargs)
+    sampler = make_sampler(cfg, storage, batch_size=int(opts.get("batch_size", _get(cfg, "train.batch_size", 64))))
+    train_diffusion_baseline(baseline, sampler, int(opts.get("steps", 2000)), lr=float(opts.get("lr", 3e-4)),
+                             progress=progress)
+    return baseline
+
+
+def make_methods(cfg: Any, policy, storage=None) -> dict[str, Any]:
     """The rows of the results table for a trained ``policy``: ``AWP``, for each
     ``eval.ablation_steps`` entry ``n`` an ``AWP (n steps)`` row (the sampling-steps ablation), and
     with ``eval.adaol.enabled`` the ``AWP(ol)`` row (:func:`awp_rl.evaluation.adaol_method`;
-    ``eval.adaol.hook``: the :class:`~awp_rl.collectors.adaol.AdaOLHook` arguments)."""
+    ``eval.adaol.hook``: the :class:`~awp_rl.collectors.adaol.AdaOLHook` arguments), and with
+    ``baselines.diffusion_actor.enabled`` torchrl's ``DiffusionActor`` on low-dim state, trained
+    here on ``storage`` (:func:`make_diffusion_baseline`)."""
     from awp_rl.evaluation import Method, adaol_method
 
     cfg = as_config(cfg)
@@ -543,6 +570,12 @@ def make_methods(cfg: Any, policy) -> dict[str, Any]:
             policy, adapt_trials=int(round(float(_get(cfg, "eval.adaol.adapt_fraction", 0.5)) * n)),
             hook_kwargs=_plain(_get(cfg, "eval.adaol.hook", {})) or {})
         methods["AWP(ol)"].num_steps = _get(cfg, "eval.num_steps", None)
+    if _get(cfg, "baselines.diffusion_actor.enabled", False):
+        if storage is None:
+            raise ValueError("make_methods: the DiffusionActor baseline is trained on the demonstrations: pass storage")
+        baseline = make_diffusion_baseline(cfg, storage, progress=bool(_get(cfg, "train.progress", False)))
+        n_act = int(_get(cfg, "eval.n_action_steps", 8))
+        methods["DiffusionActor (low-dim)"] = Method("DiffusionActor (low-dim)", policy=baseline.chunk_actor(n_act))
     return methods
 
 
@@ -656,7 +689,7 @@ def run_recipe(cfg: Any) -> dict[str, Any]:
     result: dict[str, Any] = {}
     if info.is_main:
         t = time.perf_counter()
-        methods = make_methods(cfg, trainer.eval_policy.cpu())
+        methods = make_methods(cfg, trainer.eval_policy.cpu(), storage)
         rows = run_evaluation(cfg, methods, progress=True)
         timings["eval_s"] = time.perf_counter() - t
         timings["total_s"] = time.perf_counter() - t_start

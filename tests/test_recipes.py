@@ -40,7 +40,7 @@ def test_main_end_to_end_and_resume(recipe, tmp_path):
     assert "| method |" in out and "| AWP |" in out and "| random |" in out, out[-2000:]
     results = json.loads((tmp_path / "results" / "smoke.json").read_text())
     methods = {row["method"] for row in results["rows"]}
-    assert {"AWP", "random"} <= methods
+    assert {"AWP", "random", "DiffusionActor (low-dim)"} <= methods
     assert all(row["n_episodes"] == 1 for row in results["rows"])
     assert (tmp_path / "results" / "smoke.md").read_text().startswith("#")
     assert _checkpoint_step(tmp_path) == 3

@@ -82,6 +82,16 @@ eval:
     adapt_fraction: 0.5
     hook: {lr: 1.0e-4, updates_per_sample: 2, lora: {rank: 16, layers: 4}}   # paper: lr 5e-7 at 2B; layers capped at the depth
 
+baselines:
+  diffusion_actor:         # torchrl DiffusionActor (DDPM MLP) on low-dim state: the external reference row
+    enabled: false
+    steps: 2000
+    lr: 3.0e-4
+    batch_size: 64
+    num_steps: 100         # DDPM steps
+    hidden: 256
+    depth: 3
+
 logger:
   backend: csv
   dir: ${output_dir}/logs

@@ -3,24 +3,25 @@
 # the command line, e.g. `python recipes/pusht/main.py preset=small train.steps=3000`.
 defaults:
   - _self_
-  - preset: main          # main (the README's main job) | small (the full CPU run) | smoke (tests)
+  - preset: main          # main (the README main job) | pixels (pixel-only state) | small (the full CPU run) | smoke (tests)
 
 name: main                 # run name: outputs/pusht/<name>/ (demos, checkpoints, logs), results/pusht/<name>.*
 seed: 0
 output_dir: outputs/pusht/${name}
 results_dir: results/pusht
 resume: false              # continue from <output_dir>/checkpoints/last.pt (and reuse demos / tokenizer)
-num_threads: null          # torch intra-op threads (null: torch's default)
+num_threads: 1             # torch intra-op threads (tiny models on a shared 2-core machine: 1 is fastest)
 device: cpu                # cpu | cuda | auto
 
 env:
   name: pusht
-  image_size: 64           # side of the rendered frames
+  image_size: 32           # side of the rendered frames (32²: 2x the training steps of 64² in the budget)
   max_steps: 300           # PushT episode limit (demos and evaluation)
   obs_keys: [pixels, state]   # state = agent xy (paper-faithful); pixels carry the block
+  block_pose_in_state: true   # PRIVILEGED: state = [agent xy, block x, y, angle]; false = pixel-only (paper)
 
 data:
-  n_episodes: 40           # expert demonstrations (seeds first_seed, first_seed + 1, ...)
+  n_episodes: 80           # expert demonstrations (seeds first_seed, first_seed + 1, ...)
   first_seed: 100000       # DEMO_SEED_OFFSET: evaluation seeds 0 .. 99999 never overlap
   path: ${output_dir}/demos
   in_memory: true          # read the dataset into RAM (fast window gathers)
@@ -44,19 +45,19 @@ model:
   known_attends_known: false
 
 loss:
-  p_action: 0.5            # probability of mode I per sample (paper: both modes); 1.0 = no world-model loss
+  p_action: 0.9            # probability of mode I per sample (paper: both modes); 1.0 = no world-model loss
   time_sampling: logit_normal
 
 optim:
-  lr: 1.0e-3
+  lr: 6.0e-3
   betas: [0.9, 0.999]
   weight_decay: 0.0
   decay_steps: 0.3         # linear decay to final_lr_fraction over the last 30 % of the steps (or a step count)
   final_lr_fraction: 0.01  # paper: 1 %
 
 train:
-  steps: 1500
-  batch_size: 32           # per process (DDP: global batch = batch_size * world size)
+  steps: 4500
+  batch_size: 64           # per process (DDP: global batch = batch_size * world size)
   grad_clip: 1.0
   ema_decay: 0.995
   bf16: false              # autocast bf16 on CPU: faster for `small`, slower for `tiny` (measured)
@@ -65,7 +66,7 @@ train:
   progress: true
 
 eval:
-  n_episodes: 20           # evaluation seeds first_seed .. first_seed + n - 1
+  n_episodes: 50           # evaluation seeds first_seed .. first_seed + n - 1
   first_seed: 0
   domains: [original]      # original | texture | light | color
   n_action_steps: 8
@@ -79,6 +80,16 @@ eval:
     enabled: false
     adapt_fraction: 0.5
     hook: {lr: 1.0e-4, updates_per_sample: 2, lora: {rank: 16, layers: 4}}   # paper: lr 5e-7 at 2B; layers capped at the depth
+
+baselines:
+  diffusion_actor:         # torchrl DiffusionActor (DDPM MLP) on low-dim state: the external reference row
+    enabled: false
+    steps: 2000
+    lr: 3.0e-4
+    batch_size: 64
+    num_steps: 100         # DDPM steps
+    hidden: 256
+    depth: 3
 
 logger:
   backend: csv             # csv | tensorboard | wandb | none

@@ -8,3 +8,4 @@ model:
   num_steps: 2
 train: {steps: 3, batch_size: 4, log_every: 1, checkpoint_every: 2, progress: false}
 eval: {n_episodes: 1, n_action_steps: 4, max_steps: 8, num_envs: 1, domains: [original, tilt]}
+baselines: {diffusion_actor: {enabled: true, steps: 3, num_steps: 5, batch_size: 4}}

@@ -10,7 +10,7 @@ seed: 0
 output_dir: outputs/contact/${name}
 results_dir: results/contact
 resume: false
-num_threads: null
+num_threads: 1
 device: cpu
 
 env:
@@ -46,19 +46,19 @@ model:
   known_attends_known: false
 
 loss:
-  p_action: 0.5
+  p_action: 0.9
   time_sampling: logit_normal
 
 optim:
-  lr: 1.0e-3
+  lr: 3.0e-3
   betas: [0.9, 0.999]
   weight_decay: 0.0
   decay_steps: 0.3
   final_lr_fraction: 0.01
 
 train:
-  steps: 1500
-  batch_size: 32
+  steps: 3000
+  batch_size: 64
   grad_clip: 1.0
   ema_decay: 0.995
   bf16: false

@@ -1,16 +1,20 @@
 # @package _global_
-# The full `small` run (issue 6, acceptance 3): small streams (17 M world model + 8.8 M action
-# expert), bf16 autocast, 200 demonstrations, all four domains with AWP and AWP(ol), the sampling-
-# steps ablation. Baseline/ablation runs: see recipes/pusht/README.md.
+# The full `small` run (issue 6, acceptance 3): small streams (17.1 M world model + 8.9 M action
+# expert), 64² frames, bf16 autocast (1.3x faster than fp32 here: 1.8 vs 2.4 s per batch-32 step on
+# one core), 200 demonstrations, all four domains with AWP and AWP(ol), the sampling-steps ablation
+# and the DiffusionActor reference. Ablation runs (one training each): see recipes/pusht/README.md.
 name: small
+env: {image_size: 64}
 data: {n_episodes: 200}
 model:
   preset: small
   horizons: {history: 2, horizon: 16, future_frames: 4, frame_stride: 4}
+loss: {p_action: 0.5}      # both modes, as in the paper
 optim: {lr: 1.0e-3}
-train: {steps: 6000, batch_size: 32, bf16: true, checkpoint_every: 500, ema_decay: 0.999}
+train: {steps: 2500, batch_size: 32, bf16: true, checkpoint_every: 250, ema_decay: 0.999}
 eval:
   n_episodes: 30
   domains: [original, texture, light, color]
   ablation_steps: [2, 5, 20]
   adaol: {enabled: true}
+baselines: {diffusion_actor: {enabled: true}}

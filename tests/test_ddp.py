@@ -67,5 +67,22 @@ def test_two_gloo_replicas_stay_identical(tmp_path):
     assert trained[key].abs().sum() > 0  # zero-initialised head: moved by training
 
 
+def test_pusht_recipe_under_torchrun(tmp_path):
+    """The recipe script itself under torchrun: rank 0 collects, both train with DDP, rank 0 evaluates."""
+    import json
+
+    root = Path(__file__).parents[1]
+    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(root))
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", "--master_port=0",
+           "--rdzv_backend=c10d", "--rdzv_endpoint=localhost:0", str(root / "recipes/pusht/main.py"), "preset=smoke",
+           f"output_dir={tmp_path / 'out'}", f"results_dir={tmp_path / 'results'}",
+           "baselines.diffusion_actor.enabled=false"]
+    proc = subprocess.run(cmd, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=240)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    assert proc.stdout.count("| AWP |") == 1  # only rank 0 evaluates and prints
+    meta = json.loads((tmp_path / "results" / "smoke.json").read_text())["meta"]
+    assert meta["train"]["world_size"] == 2 and meta["train"]["steps"] == 3
+
+
 if __name__ == "__main__":
     _worker(Path(sys.argv[1]))

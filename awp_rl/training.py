@@ -22,7 +22,6 @@ import csv
 import math
 import os
 import time
-import warnings
 from contextlib import nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -119,28 +118,6 @@ def _bf16_context(enabled: bool, device: torch.device):
     if not enabled:
         return nullcontext()
     return torch.autocast(device.type, dtype=torch.bfloat16)
-
-
-class _QuietBF16:
-    """Silence torch's "Mismatch dtype between input and weight" notice under autocast: fp32
-    RMSNorm weights on bf16 activations fall back to the unfused kernel (correct, just slower)."""
-
-    def __init__(self, enabled: bool):
-        self.enabled = enabled
-        self._ctx = None
-
-    def __enter__(self):
-        if self.enabled:
-            self._ctx = warnings.catch_warnings()
-            self._ctx.__enter__()
-            warnings.filterwarnings("ignore", message="Mismatch dtype between input and weight")
-        return self
-
-    def __exit__(self, *exc):
-        if self._ctx is not None:
-            self._ctx.__exit__(*exc)
-            self._ctx = None
-        return False
 
 
 # ---------------------------------------------------------------------------------------- trainer
@@ -250,10 +227,9 @@ class Trainer:
     # -- one step ------------------------------------------------------------------------------
     def _step(self, batch) -> tuple[float, float, Any]:
         self.optimizer.zero_grad(set_to_none=True)
-        with _QuietBF16(self.bf16), _bf16_context(self.bf16, self.dist.device):
+        with _bf16_context(self.bf16, self.dist.device):
             total, losses = self._total(batch)
-        with _QuietBF16(self.bf16):
-            total.backward()
+        total.backward()
         grad_norm = float("nan")
         if self.grad_clip is not None:
             grad_norm = float(torch.nn.utils.clip_grad_norm_(self.params, self.grad_clip))

@@ -566,10 +566,20 @@ def make_methods(cfg: Any, policy, storage=None) -> dict[str, Any]:
         # the paper's protocol per domain on a copy of the pre-trained policy: the first
         # adapt_fraction of the seeds adapt online (LoRA, mode-II loss), the rest run frozen
         n = int(_get(cfg, "eval.n_episodes", 20))
-        methods["AWP(ol)"] = adaol_method(
+        score_key = _get(cfg, "eval.score_key", None)
+        extra = {"reward_key": score_key} if score_key else {}  # trials scored like the other rows
+        method = adaol_method(
             policy, adapt_trials=int(round(float(_get(cfg, "eval.adaol.adapt_fraction", 0.5)) * n)),
-            hook_kwargs=_plain(_get(cfg, "eval.adaol.hook", {})) or {})
-        methods["AWP(ol)"].num_steps = _get(cfg, "eval.num_steps", None)
+            hook_kwargs=_plain(_get(cfg, "eval.adaol.hook", {})) or {}, **extra)
+        if score_key:
+            inner = method.evaluate
+
+            def evaluate(*args, score_key=None, **kwargs):  # the protocol scores by reward_key instead
+                return inner(*args, **kwargs)
+
+            method.evaluate = evaluate
+        method.num_steps = _get(cfg, "eval.num_steps", None)
+        methods["AWP(ol)"] = method
     if _get(cfg, "baselines.diffusion_actor.enabled", False):
         if storage is None:
             raise ValueError("make_methods: the DiffusionActor baseline is trained on the demonstrations: pass storage")

@@ -1,7 +1,7 @@
 """Subprocess smoke tests of every recipe script with tiny overrides (TorchRL's sota-implementations style).
 
-Each run uses the recipe's ``smoke`` preset (2 short demonstrations, 3 training steps, one short
-evaluation episode) in a temporary output folder and checks what the script promises: a results
+Each run uses the recipe's ``smoke`` preset (2 short demonstrations, 3 training steps, two short
+evaluation episodes per row, AdaOL and the DiffusionActor row included) in a temporary output folder and checks what the script promises: a results
 table on stdout, the markdown/JSON results, a checkpoint with the trained step, and that
 ``resume=true`` continues from that checkpoint.
 """
@@ -40,13 +40,16 @@ def test_main_end_to_end_and_resume(recipe, tmp_path):
     assert "| method |" in out and "| AWP |" in out and "| random |" in out, out[-2000:]
     results = json.loads((tmp_path / "results" / "smoke.json").read_text())
     methods = {row["method"] for row in results["rows"]}
-    assert {"AWP", "random", "DiffusionActor (low-dim)"} <= methods
-    assert all(row["n_episodes"] == 1 for row in results["rows"])
+    assert {"AWP", "AWP(ol)", "random", "DiffusionActor (low-dim)"} <= methods
+    assert all(row["n_episodes"] == 2 for row in results["rows"])
+    adaol = [row for row in results["rows"] if row["method"] == "AWP(ol)"]
+    assert all(row["info"]["summary"]["adapt"]["updates"] > 0 for row in adaol)  # it adapted online
     assert (tmp_path / "results" / "smoke.md").read_text().startswith("#")
     assert _checkpoint_step(tmp_path) == 3
     assert (tmp_path / "out" / "logs" / "train" / "scalars" / "train" / "loss.csv").is_file()
     # resume with more steps: continues from step 3 (demos reused, no new collection)
-    out = _run(f"recipes/{recipe}/main.py", tmp_path, "resume=true", "train.steps=4", "eval.random_baseline=false")
+    out = _run(f"recipes/{recipe}/main.py", tmp_path, "resume=true", "train.steps=4", "eval.random_baseline=false",
+               "eval.adaol.enabled=false", "baselines.diffusion_actor.enabled=false")
     assert "resumed from step 3" in out
     assert _checkpoint_step(tmp_path) == 4
     rows = (tmp_path / "out" / "logs" / "train" / "scalars" / "train" / "loss.csv").read_text().split()

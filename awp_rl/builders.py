@@ -692,9 +692,12 @@ def run_recipe(cfg: Any) -> dict[str, Any]:
     t = time.perf_counter()
     summary = trainer.train()
     timings["train_s"] = time.perf_counter() - t
-    if info.is_main:
+    trained = summary.steps > summary.start_step
+    if info.is_main and trained:
         print(f"[train] {summary.steps} steps, final loss {summary.final_loss:.4f}, "
               f"{summary.samples_per_second:.0f} samples/s, {timings['train_s']:.0f}s", flush=True)
+    elif info.is_main:
+        print(f"[train] the checkpoint is at step {summary.steps} = train.steps: nothing to train, evaluating", flush=True)
 
     result: dict[str, Any] = {}
     if info.is_main:
@@ -704,8 +707,10 @@ def run_recipe(cfg: Any) -> dict[str, Any]:
         timings["eval_s"] = time.perf_counter() - t
         timings["total_s"] = time.perf_counter() - t_start
         meta = {"timings_s": timings, "demo_steps": len(storage), "parameters": policy.parameter_counts(),
-                "train": {"steps": summary.steps, "start_step": summary.start_step, "final_loss": summary.final_loss,
-                          "samples_per_s": summary.samples_per_second, "world_size": info.world_size}}
+                "train": {"steps": summary.steps, "start_step": summary.start_step,
+                          "final_loss": summary.final_loss if trained else None,
+                          "samples_per_s": summary.samples_per_second if trained else None,
+                          "world_size": info.world_size}}
         trials = {r.domain: r.result.info["trials"] for r in rows if r.method == "AWP(ol)" and "trials" in r.result.info}
         paths = write_report(cfg, rows, meta, adaol_trials=trials)
         print(f"\n{results_table(rows, sem=True)}\n", flush=True)

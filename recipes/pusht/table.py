@@ -5,7 +5,8 @@ the ``AWP`` row of each ablation run under its own label.
         "small_concat=fusion: concat" "small_xattn=fusion: cross-attention" --out small_table
 
 reads ``results/pusht/<run>.json`` (written by ``main.py name=<run> ...``) and writes
-``results/pusht/small_table.md|json``. Every run must have used the same evaluation seeds.
+``results/pusht/small_table.md|json``. ``run:method=label`` takes another row than ``AWP`` (e.g.
+``main:random=random``). Every run must have used the same evaluation seeds.
 """
 from __future__ import annotations
 
@@ -16,26 +17,27 @@ from awp_rl.evaluation import SuiteRow
 from awp_rl.results import load_results, results_table, write_results
 
 
-def merge(results_dir: Path, main: str, ablations: list[tuple[str, str]]) -> tuple[list[SuiteRow], dict]:
+def merge(results_dir: Path, main: str, ablations: list[tuple[str, str, str]]) -> tuple[list[SuiteRow], dict]:
     rows, meta = load_results(results_dir / f"{main}.json")
     seeds = {(r.domain, tuple(e.seed for e in r.result.episodes)) for r in rows}
     meta = {"runs": {main: "main"}, "main_meta": meta}
-    for run, label in ablations:
+    for run, method, label in ablations:
         extra, _ = load_results(results_dir / f"{run}.json")
         for r in extra:
-            if r.method != "AWP":
+            if r.method != method:
                 continue
             if (r.domain, tuple(e.seed for e in r.result.episodes)) not in seeds:
                 raise ValueError(f"run {run!r} ({r.domain}) was evaluated on other seeds than {main!r}")
             rows.append(SuiteRow(label, r.domain, r.result))
-        meta["runs"][run] = label
+        meta["runs"][f"{run}:{method}"] = label
     return rows, meta
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("main", help="run name of the main AWP run (results/<recipe>/<main>.json)")
-    parser.add_argument("ablations", nargs="*", help="run=label: the AWP row of run <run> shown as <label>")
+    parser.add_argument("ablations", nargs="*",
+                        help="run=label (the AWP row of run <run> shown as <label>) or run:method=label")
     parser.add_argument("--results-dir", default="results/pusht")
     parser.add_argument("--out", default=None, help="output name (default <main>_table)")
     args = parser.parse_args()
@@ -44,7 +46,8 @@ def main() -> None:
         if "=" not in item:
             raise SystemExit(f"ablation {item!r}: expected run=label")
         run, label = item.split("=", 1)
-        pairs.append((run, label))
+        run, _, method = run.partition(":")
+        pairs.append((run, method or "AWP", label))
     results_dir = Path(args.results_dir)
     rows, meta = merge(results_dir, args.main, pairs)
     name = args.out or f"{args.main}_table"

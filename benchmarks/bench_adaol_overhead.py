@@ -10,7 +10,13 @@ planner noise; the chunk actor plans every ``--n-action-steps`` steps. Modes:
   2 LoRA updates and its imagined-vs-real discrepancy (a mode-II sampling of ``--num-steps`` steps);
 * ``adapt, no discrepancy``: the updates only (``log_interval=0``);
 * ``adapt, discrepancy every 10``: the discrepancy on every 10th transition;
-* ``adapt, 2-step discrepancy``: the discrepancy on every transition with 2 Euler steps.
+* ``adapt, 2-step discrepancy``: the discrepancy on every transition with 2 Euler steps;
+* ``adapt, background``: the ``adapt`` work in a worker thread (``AdaOLHook(background=True)``),
+  overlapped with the next chunk's planning and execution (the acting policy one chunk behind);
+* ``adapt, background, discrepancy every 10``: the same with the discrepancy on every 10th transition.
+
+The background modes need a second core: run with ``--threads 1`` (one torch thread for the
+control loop, one for the worker) on a machine with two idle cores.
 
 Every mode runs the same network: the LoRA adapters are in place (at their pre-trained values)
 in the frozen mode too.
@@ -87,6 +93,7 @@ def main() -> None:
     policy = AdaWorldPolicy.from_preset("small", tokenizer=PixelPatchTokenizer(8), num_steps=args.num_steps)
     policy.eval()
     hook = AdaOLHook(policy, lr=5e-7, seed=args.seed)  # paper defaults: rank 16, first 4 blocks, 2 updates
+    background = AdaOLHook(policy, lr=5e-7, seed=args.seed, background=True)  # the same adapters, a shadow learner
     lora, total = lora_parameter_count(policy)
     h = policy.horizons
     print(f"small preset: {total / 1e6:.1f} M parameters, LoRA {lora / 1e3:.0f} k ({100 * lora / total:.2f} %); "
@@ -96,18 +103,24 @@ def main() -> None:
     plan = Timed(policy, "act")
     update = Timed(hook, "update")
     measure = Timed(hook, "discrepancy")
+    Timed(background, "update"), Timed(background, "discrepancy")  # (not mixed into the sync figures)
     common = dict(steps=args.steps, warmup=args.warmup, n_action_steps=args.n_action_steps,
                   image_size=args.image_size, seed=args.seed)
     rows = []
-    modes = (("frozen", False, None, None), ("adapt", True, 1, None), ("adapt, no discrepancy", True, 0, None),
-             ("adapt, discrepancy every 10", True, 10, None), ("adapt, 2-step discrepancy", True, 1, 2))
-    for name, use_hook, interval, disc_steps in modes:
-        if use_hook:
-            hook.log_interval, hook.discrepancy_steps = interval, disc_steps
-        n_updates, n_measures = len(update.times), len(measure.times)
-        times = run(policy, hook if use_hook else None, **common)
+    modes = (("frozen", None, None, None), ("adapt", hook, 1, None), ("adapt, no discrepancy", hook, 0, None),
+             ("adapt, discrepancy every 10", hook, 10, None), ("adapt, 2-step discrepancy", hook, 1, 2),
+             ("adapt, background", background, 1, None), ("adapt, background, discrepancy every 10", background, 10, None))
+    for name, mode_hook, interval, disc_steps in modes:
+        if mode_hook is not None:
+            mode_hook.log_interval, mode_hook.discrepancy_steps = interval, disc_steps
+        times = run(policy, mode_hook, **common)  # (run resets the hook: its counters count this mode)
+        counts = {"updates": 0, "measurements": 0}
+        if mode_hook is not None:
+            mode_hook.wait()
+            counts = mode_hook.counters
         rows.append((name, 1e3 * sum(times) / len(times), 1e3 * statistics.median(times),
-                     len(update.times) - n_updates, len(measure.times) - n_measures))
+                     counts["updates"], counts["measurements"]))
+    background.close()
     base = rows[0][1]
     print(f"\n| mode | ms / control step (mean) | median | ratio to frozen | updates | discrepancy measurements |")
     print("|---|---|---|---|---|---|")

@@ -478,3 +478,59 @@ def test_end_episode_flushes_the_last_transitions():
     assert hook.observe(roll)["samples"] == 1
     stats = hook.end_episode()
     assert stats["samples"] == 2 and stats["updates"] == 4 and hook.buffer.pending == 0
+
+
+class TestBackgroundAdaptation:
+    """``background=True``: a shadow learner in a worker thread; the acting policy one chunk behind."""
+
+    def test_learner_matches_the_synchronous_hook_and_the_actor_lags_one_batch(self):
+        sync_policy, bg_policy = _square_policy(), _square_policy()
+        sync, bg = _hook(sync_policy), _hook(bg_policy, background=True)
+        # the shadow shares the frozen base weights (same storage), owns its adapters
+        acting = dict(bg_policy.named_parameters())
+        learner = dict(bg.learner.named_parameters())
+        assert acting.keys() == learner.keys()
+        for name, p in acting.items():
+            same = p.data_ptr() == learner[name].data_ptr()
+            assert same == (".lora_" not in name), name
+        pretrained = [p.detach().clone() for p in lora_parameters(bg_policy)]
+        rolls = _stream(seeds=(200, 201, 202))
+        snapshots = []
+        for i, roll in enumerate(rolls):
+            sync.observe(roll)
+            stats = bg.observe(roll)
+            # the acting policy holds what the learner had after the previous batch
+            expected = pretrained if i == 0 else snapshots[-1]
+            assert all(torch.equal(p, q) for p, q in zip(lora_parameters(bg_policy), expected))
+            bg.wait()
+            snapshots.append([p.detach().clone() for p in bg.params])
+            bg._job = None  # (already waited) keep the next observe's wait a no-op
+            assert stats["samples"] == (4 * i)
+        bg.end_episode(), sync.end_episode()
+        # the learner did exactly what the synchronous hook did (same transitions, same order)
+        assert all(torch.equal(p, q) for p, q in zip(bg.params, lora_parameters(sync_policy)))
+        assert all(torch.equal(p, q) for p, q in zip(lora_parameters(bg_policy), bg.params))
+        assert bg.counters == sync.counters and bg.counters["updates"] > 0
+        assert [r.get("discrepancy") for r in bg.history] == [r.get("discrepancy") for r in sync.history]
+        # base weights untouched, reset restores the acting policy exactly
+        bg.reset()
+        assert all(torch.equal(p, q) for p, q in zip(lora_parameters(bg_policy), pretrained))
+        bg.close()
+
+    def test_protocol_runs_in_background_and_records_every_transition(self):
+        from awp_rl.collectors.protocol import run_adaol_protocol
+
+        policy = _square_policy()
+        result = run_adaol_protocol(policy, lambda s: make_square_env("B", seed=s, max_steps=24), trials=2, adapt_trials=1,
+                                    n_action_steps=8, max_steps=24, seeds=[3, 4],
+                                    hook_kwargs={"lr": 1e-3, "lora": {"rank": 4, "layers": 2}, "background": True})
+        adapt, frozen = result.trials
+        assert adapt.transitions == 3 and adapt.updates == 6 and frozen.updates == 0 and frozen.transitions == 3
+        assert adapt.discrepancy is not None and frozen.discrepancy is not None
+
+
+def test_add_init_tracker_on_an_env_with_a_single_transform():
+    env = TransformedEnv(SquareWorld("A"), InitTracker())  # .transform is the InitTracker itself, not a Compose
+    assert add_init_tracker(env) is env and isinstance(env.transform, InitTracker)
+    other = add_init_tracker(TransformedEnv(SquareWorld("A"), StepCounter(5)))
+    assert "is_init" in other.reset().keys()

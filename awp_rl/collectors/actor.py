@@ -21,7 +21,7 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
-from torchrl.envs import EnvBase, InitTracker, TransformedEnv
+from torchrl.envs import Compose, EnvBase, InitTracker, TransformedEnv
 from torchrl.modules import MultiStepActorWrapper
 
 from awp_rl.modules.policy import AdaWorldPolicy
@@ -129,7 +129,8 @@ def add_init_tracker(env: EnvBase, init_key: NestedKey = INIT_KEY) -> Transforme
     >>> "is_init" in add_init_tracker(make_pusht_env(obs_keys=("state",))).reset().keys()
     True
     """
-    transforms = env.transform if isinstance(env, TransformedEnv) else []
+    transform = env.transform if isinstance(env, TransformedEnv) else None
+    transforms = list(transform) if isinstance(transform, Compose) else [transform] if transform is not None else []
     if any(isinstance(t, InitTracker) for t in transforms):
         return env
     if isinstance(env, TransformedEnv):

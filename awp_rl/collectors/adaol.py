@@ -25,12 +25,27 @@ In a torchrl :class:`~torchrl.trainers.Trainer` (stages per collected batch)::
 
 Build the trainer with :func:`make_adaol_trainer` (``optimization_stepper=hook.stepper``,
 ``optim_steps_per_batch=None``). Without a trainer, :meth:`AdaOLHook.observe` does the same on a batch.
+
+Overlapped adaptation (``background=True``): the hook adapts a *shadow* of the policy (its own LoRA
+adapters, the frozen base weights shared, not copied) in a worker thread, while the robot plans and
+executes the next chunk with the acting policy; at the next :meth:`~AdaOLHook.observe` the hook
+waits for that work and copies the shadow's adapters into the acting policy. The learner runs the
+same sequence of measurements and updates as the synchronous hook; the acting policy lags it by
+exactly one chunk (chunk k+1 is planned with the adapters updated on the transitions completed up
+to chunk k−1), whatever the timing, so runs stay reproducible. With one torch thread per Python
+thread, the adaptation then costs the control loop only the time by which it exceeds one chunk of
+planning and execution (measured in ``benchmarks/bench_adaol_overhead.py``)::
+
+    control thread:  plan k+1 ─ execute k+1 ─ observe(k+1): wait ▸ publish ▸ submit ─ plan k+2 ...
+    worker thread:   measure + update on chunk k ────┘                      └─ measure + update on k+1
 """
 from __future__ import annotations
 
+import copy
 import math
 import warnings
 from collections import deque
+from concurrent.futures import Future, ThreadPoolExecutor
 from typing import Any
 
 import torch
@@ -90,6 +105,9 @@ class AdaOLHook(TrainerHookBase):
         seed: seeds the hook's generator (loss noise, imagination noise, restores).
         logger: optional torchrl :class:`~torchrl.record.loggers.Logger` for :meth:`observe` (a Trainer
             logs through its own logger).
+        background: adapt a shadow of the policy in a worker thread, overlapped with the next chunk
+            (see the module docstring): :meth:`observe` returns at once and the acting policy gets the
+            new adapters one chunk later. ``False`` (default): the paper's order, adapt then plan.
 
     Example:
         >>> import torch
@@ -112,7 +130,7 @@ class AdaOLHook(TrainerHookBase):
                  optimizer: str = "adam", optimizer_kwargs: dict | None = None, max_grad_norm: float | None = 1.0,
                  outlier_k: float = 6.0, outlier_window: int = 64, outlier_warmup: int = 8,
                  max_relative_norm: float | None = 0.1, restore_prob: float = 0.0, loss_kwargs: dict | None = None,
-                 seed: int = 0, logger=None) -> None:
+                 seed: int = 0, logger=None, background: bool = False) -> None:
         if not isinstance(policy, AdaWorldPolicy):
             raise TypeError(f"AdaOLHook: expected an AdaWorldPolicy, got {type(policy).__name__}")
         if not (policy.has("world_model") or policy.has("force")):
@@ -134,6 +152,12 @@ class AdaOLHook(TrainerHookBase):
             add_lora(policy, **{"seed": self.seed, **(lora or {})})  # seeded adapter init: reproducible runs
         elif lora:
             raise ValueError("AdaOLHook: the policy already carries LoRA adapters; do not pass lora=")
+        self.background = bool(background)
+        # the learner: the policy itself, or (background) a shadow sharing its frozen base weights
+        self.learner = _shadow_policy(policy) if self.background else policy
+        self._acting_params = lora_parameters(policy)
+        self._executor: ThreadPoolExecutor | None = None
+        self._job: Future | None = None
         self.lr = float(lr)
         self.updates_per_sample = int(updates_per_sample)
         self.log_interval = int(log_interval)
@@ -145,9 +169,9 @@ class AdaOLHook(TrainerHookBase):
         self.restore_prob = float(restore_prob)
         self.logger = logger
         self.generator = torch.Generator().manual_seed(self.seed)
-        self.loss = AWPLoss(policy, p_action=0.0, generator=self.generator, **(loss_kwargs or {}))
-        self.buffer = OnlineTransitionBuffer.for_policy(policy, **(buffer or {}))
-        self.params = lora_parameters(policy)
+        self.loss = AWPLoss(self.learner, p_action=0.0, generator=self.generator, **(loss_kwargs or {}))
+        self.buffer = OnlineTransitionBuffer.for_policy(self.learner, **(buffer or {}))
+        self.params = lora_parameters(self.learner)
         self._optimizer_name, self._optimizer_kwargs = optimizer, dict(optimizer_kwargs or {})
         self.optimizer = self._make_optimizer()
         self._pretrained = [p.detach().clone() for p in self.params]
@@ -169,8 +193,8 @@ class AdaOLHook(TrainerHookBase):
         out = []
         if self.max_relative_norm is None:
             return out
-        for name in lora_spec(self.policy).modules:
-            m = self.policy.get_submodule(name)
+        for name in lora_spec(self.learner).modules:
+            m = self.learner.get_submodule(name)
             a, b = m.lora_A[ADAPTER_NAME].weight, m.lora_B[ADAPTER_NAME].weight
             w_norm = float(m.get_base_layer().weight.detach().float().norm())
             out.append((a, b, float(m.scaling[ADAPTER_NAME]), self.max_relative_norm * w_norm))
@@ -186,22 +210,51 @@ class AdaOLHook(TrainerHookBase):
     # -- phases -----------------------------------------------------------------------------------
     def freeze(self) -> None:
         """Stop updating (the frozen phase); transitions are still recorded and measured."""
+        self.wait()
         self.frozen = True
 
     def unfreeze(self) -> None:
+        self.wait()
         self.frozen = False
 
     def reset(self) -> None:
         """Back to the pre-trained adapters (bit for bit), a fresh optimiser, empty buffer and counters, unfrozen."""
+        self.wait()
         with torch.no_grad():
             for p, p0 in zip(self.params, self._pretrained):
                 p.copy_(p0)
                 p.grad = None
+        self._publish()
         self.optimizer = self._make_optimizer()
         self.buffer.clear()
         self.generator.manual_seed(self.seed)
         self.frozen = False
         self._reset_state()
+
+    # -- background adaptation ------------------------------------------------------------------
+    def wait(self) -> None:
+        """Finish the background work in flight (re-raising its error) and give its adapters to the acting policy."""
+        job, self._job = self._job, None
+        if job is not None:
+            job.result()
+            self._publish()
+
+    @torch.no_grad()
+    def _publish(self) -> None:
+        if self.learner is not self.policy:
+            for acting, learned in zip(self._acting_params, self.params):
+                acting.copy_(learned)
+
+    def _drain(self) -> None:
+        while (sample := self.next_sample()) is not None:
+            self.update(sample)
+
+    def close(self) -> None:
+        """Finish the background work and stop the worker thread (a later :meth:`observe` starts a new one)."""
+        self.wait()
+        if self._executor is not None:
+            self._executor.shutdown(wait=True)
+            self._executor = None
 
     # -- data in ------------------------------------------------------------------------------
     def ingest(self, batch: TensorDictBase) -> TensorDictBase:
@@ -215,10 +268,15 @@ class AdaOLHook(TrainerHookBase):
             self._queue.append([window, 0 if self.frozen else self.updates_per_sample, False])
 
     def end_episode(self) -> dict[str, Any]:
-        """The current episode is over (a trial hit its step limit): adapt on its last, padded transitions."""
+        """The current episode is over (a trial hit its step limit): adapt on its last, padded transitions.
+
+        Also in background mode this returns with every transition of the episode measured and
+        adapted on (the per-trial records are complete) and the acting policy up to date.
+        """
+        self.wait()
         self._enqueue(self.buffer.end_episode())
-        while (sample := self.next_sample()) is not None:
-            self.update(sample)
+        self._drain()
+        self._publish()
         return self.log_batch()
 
     def next_sample(self, batch: TensorDictBase | None = None) -> TensorDictBase | None:
@@ -256,7 +314,7 @@ class AdaOLHook(TrainerHookBase):
     @torch.no_grad()
     def discrepancy(self, window: TensorDictBase) -> dict[str, float]:
         """``mean((E(o′) − E(ô′))²)`` over latent elements (and the future force's, raw units) of one transition."""
-        policy, out = self.policy, {}
+        policy, out = self.learner, {}
         work = window.clone(False)
         policy.imagine(work, num_steps=self.discrepancy_steps, generator=self.generator)
         if policy.has("world_model"):
@@ -345,11 +403,25 @@ class AdaOLHook(TrainerHookBase):
 
     # -- plain Python ------------------------------------------------------------------------------
     def observe(self, batch: TensorDictBase) -> dict[str, Any]:
-        """Ingest ``batch`` and adapt on every transition it completed (no Trainer needed); returns :meth:`log_batch`."""
+        """Ingest ``batch`` and adapt on every transition it completed (no Trainer needed); returns :meth:`log_batch`.
+
+        In background mode: wait for the previous batch's work, give its adapters to the acting
+        policy, then start this batch's work in the worker thread and return the statistics of the
+        work finished so far.
+        """
+        if not self.background:
+            self.ingest(batch)
+            self._drain()
+            return self.log_batch(batch)
+        self.wait()
+        stats = self.log_batch(batch)
         self.ingest(batch)
-        while (sample := self.next_sample()) is not None:
-            self.update(sample)
-        return self.log_batch(batch)
+        if self._queue:
+            self.learner.train(self.policy.training)
+            if self._executor is None:
+                self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="adaol")
+            self._job = self._executor.submit(self._drain)
+        return stats
 
     def log_batch(self, batch: TensorDictBase | None = None) -> dict[str, Any]:
         """``post_steps_log`` stage: counters and this batch's mean discrepancy (``adaol/...`` keys for a Trainer)."""
@@ -363,6 +435,7 @@ class AdaOLHook(TrainerHookBase):
         return out
 
     def _trainer_log(self, batch: TensorDictBase) -> dict[str, float]:
+        self._publish()  # a background hook driven by a Trainer updates in the trainer's thread
         return {f"adaol/{k}": float(v) for k, v in self.log_batch(batch).items()}
 
     # -- torchrl Trainer ------------------------------------------------------------------------------
@@ -377,6 +450,7 @@ class AdaOLHook(TrainerHookBase):
 
     def state_dict(self) -> dict[str, Any]:
         """Adapters, pre-trained adapters, optimiser, counters and the outlier history (not the step buffer)."""
+        self.wait()
         return {
             "adapters": [p.detach().clone() for p in self.params],
             "pretrained": [p.clone() for p in self._pretrained],
@@ -388,6 +462,7 @@ class AdaOLHook(TrainerHookBase):
         }
 
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        self.wait()
         adapters = state_dict["adapters"]
         if len(adapters) != len(self.params) or any(a.shape != p.shape for a, p in zip(adapters, self.params)):
             raise ValueError(f"AdaOLHook.load_state_dict: {len(adapters)} adapter tensors do not fit the policy's "
@@ -403,6 +478,18 @@ class AdaOLHook(TrainerHookBase):
         self._losses = deque(state_dict["losses"], maxlen=self.outlier_window)
         self.frozen = bool(state_dict["frozen"])
         self.generator.set_state(state_dict["generator"])
+        self._publish()
+
+
+def _shadow_policy(policy: AdaWorldPolicy) -> AdaWorldPolicy:
+    """A deep copy of ``policy`` whose LoRA parameters are its own and whose other parameters and
+    buffers are the very tensors of ``policy`` (frozen base weights: shared, not copied)."""
+    lora = {id(p) for p in lora_parameters(policy)}
+    memo = {id(t): t for t in (*policy.parameters(), *policy.buffers()) if id(t) not in lora}
+    shadow = copy.deepcopy(policy, memo)
+    if any(p.requires_grad for p in shadow.parameters() if id(p) in memo):
+        raise ValueError("AdaOLHook(background=True): the base weights must be frozen (only LoRA trains)")
+    return shadow
 
 
 def make_adaol_trainer(collector, hook: AdaOLHook, *, total_frames: int, logger=None, log_interval: int = 1,

@@ -250,6 +250,7 @@ def run_adaol_protocol(policy: AdaWorldPolicy, env_factory: Callable[[int], EnvB
             if progress is not None:
                 progress(record)
     finally:
+        hook.close()  # background mode: nothing left in flight, the worker thread stopped
         policy.train(was_training)
     result.info["counters"] = dict(hook.counters)
     return result

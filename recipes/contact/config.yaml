@@ -55,6 +55,7 @@ optim:
   weight_decay: 0.0
   decay_steps: 0.3
   final_lr_fraction: 0.01
+  fused: false             # torch's fused AdamW kernel (faster at `small`; off: committed runs reproduce bit for bit)
 
 train:
   steps: 3000

@@ -54,6 +54,7 @@ optim:
   weight_decay: 0.0
   decay_steps: 0.3         # linear decay to final_lr_fraction over the last 30 % of the steps (or a step count)
   final_lr_fraction: 0.01  # paper: 1 %
+  fused: false             # torch's fused AdamW kernel (faster at `small`; off: committed runs reproduce bit for bit)
 
 train:
   steps: 4500

@@ -10,7 +10,7 @@ model:
   preset: small
   horizons: {history: 2, horizon: 16, future_frames: 4, frame_stride: 4}
 loss: {p_action: 0.5}      # both modes, as in the paper
-optim: {lr: 1.0e-3}
+optim: {lr: 1.0e-3, fused: true}
 train: {steps: 2500, batch_size: 32, bf16: true, checkpoint_every: 250, ema_decay: 0.999}
 eval:
   n_episodes: 30

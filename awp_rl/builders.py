@@ -619,13 +619,14 @@ def write_report(cfg: Any, rows, meta: Mapping[str, Any] | None = None,
     """``<results_dir>/<name>.md`` (the table in the paper's layout) and ``.json`` (every episode),
     plus ``<name>_scores.png`` (and ``<name>_adaol.png``: discrepancy and score over the AdaOL
     trials) when matplotlib is installed. ``meta`` gets the resolved config."""
-    from awp_rl.results import plot_scores, write_results
+    from awp_rl.results import CONTACT_SCORE_TEXT, plot_scores, write_results
 
     cfg = as_config(cfg)
     name = str(_get(cfg, "name", "run"))
     out = Path(_get(cfg, "results_dir", "results"))
     meta = {**dict(meta or {}), "config": OmegaConf.to_container(cfg, resolve=True)}
-    paths = write_results(rows, out, name=name, title=f"{_task(cfg)} — {name}", meta=meta)
+    paths = write_results(rows, out, name=name, title=f"{_task(cfg)} — {name}", meta=meta,
+                          score_text=CONTACT_SCORE_TEXT if _task(cfg) == "contact" else None)
     try:
         paths["plot"] = plot_scores(rows, out / f"{name}_scores.png", title=f"{_task(cfg)} — {name}")
         if adaol_trials:

@@ -165,9 +165,14 @@ def _gains_text(gains: list[dict], base: str, adapted: str) -> str:
     return "\n".join(lines)
 
 
+PUSHT_SCORE_TEXT = "the per-episode maximum reward (PushT coverage / 0.95, clipped to 1)"
+CONTACT_SCORE_TEXT = "the per-episode maximum coverage (the erased fraction of the marks on the board)"
+
+
 def write_results(rows: Iterable[SuiteRow | Mapping], out_dir: str | os.PathLike, *, name: str = "results",
                   title: str | None = None, meta: Mapping[str, Any] | None = None,
-                  adaol: tuple[str, str] | None = ("AWP", "AWP(ol)"), **table_kwargs) -> dict[str, Path]:
+                  adaol: tuple[str, str] | None = ("AWP", "AWP(ol)"), score_text: str | None = None,
+                  **table_kwargs) -> dict[str, Path]:
     """Write ``<out_dir>/<name>.md`` and ``<out_dir>/<name>.json`` atomically; returns their paths.
 
     Args:
@@ -177,6 +182,7 @@ def write_results(rows: Iterable[SuiteRow | Mapping], out_dir: str | os.PathLike
         title: heading of the markdown file.
         meta: JSON-serialisable facts of the run (config, seeds, timings), in both files.
         adaol: ``(base, adapted)`` method names whose per-domain gain is listed under the table.
+        score_text: what the score is, for the caption (default: the PushT score).
         **table_kwargs: passed to :func:`results_table`.
 
     >>> import tempfile
@@ -191,8 +197,8 @@ def write_results(rows: Iterable[SuiteRow | Mapping], out_dir: str | os.PathLike
     out_dir = Path(out_dir)
     n_seeds = sorted({r.result.n_episodes for r in rows})
     parts = [f"# {title or name}", "", results_table(rows, **table_kwargs), "",
-             f"Score = mean over evaluation seeds of the per-episode maximum reward (PushT coverage / 0.95, "
-             f"clipped to 1); success rate in parentheses. Seeds per cell: {', '.join(map(str, n_seeds))}."]
+             f"Score = mean over evaluation seeds of {score_text or PUSHT_SCORE_TEXT}; success rate in parentheses. "
+             f"Seeds per cell: {', '.join(map(str, n_seeds))}."]
     if adaol is not None:
         gains = adaol_gains(rows, *adaol)
         if gains:

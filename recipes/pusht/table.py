@@ -14,7 +14,7 @@ import argparse
 from pathlib import Path
 
 from awp_rl.evaluation import SuiteRow
-from awp_rl.results import load_results, results_table, write_results
+from awp_rl.results import CONTACT_SCORE_TEXT, load_results, results_table, write_results
 
 
 def merge(results_dir: Path, main: str, ablations: list[tuple[str, str, str]]) -> tuple[list[SuiteRow], dict]:
@@ -51,7 +51,8 @@ def main() -> None:
     results_dir = Path(args.results_dir)
     rows, meta = merge(results_dir, args.main, pairs)
     name = args.out or f"{args.main}_table"
-    paths = write_results(rows, results_dir, name=name, title=f"{results_dir.name} — {name}", meta=meta)
+    paths = write_results(rows, results_dir, name=name, title=f"{results_dir.name} — {name}", meta=meta,
+                          score_text=CONTACT_SCORE_TEXT if results_dir.name == "contact" else None)
     print(results_table(rows, sem=True))
     print(f"[table] {paths['md']}")
 

@@ -10,7 +10,10 @@ Three models per row, with identical weights:
     ``policy.velocity``), the same computation as the default but with the block mask;
   - ``cached``: the same masked model through ``policy.act`` (known tokens' keys/values computed
     once per chunk, only the action tokens run per step). Its outputs equal ``masked`` (tested in
-    tests/test_known_token_cache.py); the ratio masked/cached is the caching speed-up.
+    tests/test_known_token_cache.py); the ratio masked/cached is the caching speed-up;
+  - ``cached+compile`` (with ``--compile``): ``cached`` after ``policy.compile_sampling()`` (the
+    per-step target pass through torch.compile; compiling happens in the warm-up call, its time
+    is printed separately).
 
 Shapes are the PushT recipe's (64² frames, pixel-patch tokenizer of patch 8: 16 world-model tokens
 per frame, action horizon 16); ``--histories`` sets T_c (the recipe uses 2; the paper's PushT 5).
@@ -29,7 +32,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import _common as C  # noqa: E402
 
 
-def actors(policy, masked, td, steps: int, bf16: bool):
+def actors(policy, masked, td, steps: int, bf16: bool, compiled=None):
     """Callables sampling one chunk: {"unmasked", "masked", "cached"} -> fn()."""
     from awp_rl.modules.sampler import euler_sample
 
@@ -51,7 +54,10 @@ def actors(policy, masked, td, steps: int, bf16: bool):
                                torch.Generator().manual_seed(0))
             return masked._unnorm("action", out["action"])
 
-    return {"unmasked": act(policy), "masked": masked_uncached, "cached": act(masked)}
+    fns = {"unmasked": act(policy), "masked": masked_uncached, "cached": act(masked)}
+    if compiled is not None:
+        fns["cached+compile"] = act(compiled)
+    return fns
 
 
 def main(argv=None) -> None:
@@ -67,6 +73,7 @@ def main(argv=None) -> None:
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--clock", choices=["wall", "cpu"], default="wall")
+    parser.add_argument("--compile", action="store_true", help="add the cached+compile column (torch.compile)")
     args = parser.parse_args(argv)
     threads = C.set_threads(args.threads)
     print(C.machine_line(threads))
@@ -78,15 +85,27 @@ def main(argv=None) -> None:
         masked = C.make_policy(args.preset, known_attends_known=True, **kw).eval()
         masked.load_state_dict(policy.state_dict())
         td = C.make_batch(policy, 1, args.image_size, future=False)[0]
+        compiled = None
+        if args.compile:
+            import copy
+            import time
+
+            compiled = copy.deepcopy(masked).compile_sampling()
+            start = time.perf_counter()
+            compiled.act(td.clone(False), num_steps=2)
+            print(f"T_c={history}: compile (first chunk) {time.perf_counter() - start:.1f} s wall")
         tokens[history] = C.token_counts(policy, args.image_size)
         for dt in args.dtypes:
             for steps in args.steps:
-                fns = actors(policy, masked, td, steps, dt == "bf16")
+                fns = actors(policy, masked, td, steps, dt == "bf16", compiled)
                 ms = {k: 1e3 * C.timeit(fn, repeats=args.repeats, warmup=1).clock(args.clock) for k, fn in fns.items()}
+                best = ms.get("cached+compile", ms["cached"])
                 rows.append([history, dt, steps, ms["unmasked"], ms["masked"], ms["cached"], ms["masked"] / ms["cached"],
-                             ms["unmasked"] / ms["cached"], 1e3 / ms["cached"], args.n_action_steps * 1e3 / ms["cached"]])
-    headers = ["T_c", "dtype", "steps", "unmasked ms", "masked ms", "cached ms", "masked/cached", "unmasked/cached",
-               "chunks/s", f"control Hz ({args.n_action_steps}/chunk)"]
+                             ms["unmasked"] / ms["cached"]] + ([best] if compiled is not None else [])
+                            + [1e3 / best, args.n_action_steps * 1e3 / best])
+    headers = ["T_c", "dtype", "steps", "unmasked ms", "masked ms", "cached ms", "masked/cached", "unmasked/cached"]
+    headers += ["cached+compile ms"] if args.compile else []
+    headers += ["chunks/s", f"control Hz ({args.n_action_steps}/chunk)"]
     print(C.table(headers, rows, title=f"mode-I latency per chunk, {args.preset}, batch 1, {args.clock} clock"))
     for history, counts in tokens.items():
         print(f"tokens per sample at T_c={history}: {counts}  (cached: {counts.get('wm_known', 0) + counts.get('force_known', 0)} "

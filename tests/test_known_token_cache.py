@@ -4,6 +4,7 @@ import torch
 from tensordict import TensorDict
 
 from awp_rl.modules import AdaWorldPolicy, PixelPatchTokenizer
+from awp_rl.modules.fusion import run_blocks
 from awp_rl.modules.sampler import euler_sample
 
 
@@ -60,3 +61,18 @@ class TestKnownTokenCache:
         v2 = policy.velocity({**flow, "action": (x + 5.0, m)}, t, p.state)
         torch.testing.assert_close(v1["world_model"], v2["world_model"])
         assert (v1["action"] - v2["action"]).abs().max() > 1e-4
+
+
+# torch's own Inductor import (torch.utils.mkldnn) warns about torch.jit.script_method
+@pytest.mark.filterwarnings("ignore:`torch.jit.script_method` is deprecated:DeprecationWarning")
+def test_compiled_sampling_matches_eager():
+    """``compile_sampling``: the per-step target pass through torch.compile gives eager's chunk (and back)."""
+    policy = _make_policy("mmsa").eval()
+    td = _make_td(2)
+    eager = policy.act(td.clone(), num_steps=3, generator=torch.Generator().manual_seed(0))["action"]
+    policy.compile_sampling()
+    compiled = policy.act(td.clone(), num_steps=3, generator=torch.Generator().manual_seed(0))["action"]
+    torch.testing.assert_close(compiled, eager, rtol=1e-5, atol=1e-5)
+    assert policy._step_blocks is not run_blocks
+    policy.compile_sampling(False)
+    assert policy._step_blocks is run_blocks

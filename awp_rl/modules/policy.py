@@ -156,6 +156,7 @@ class AdaWorldPolicy(TensorDictModuleBase):
         self.keys = keys or AWPKeys()
         self.t_known = t_known
         self.known_attends_known = known_attends_known
+        self._step_blocks = run_blocks  # the per-step target pass of cached sampling (see compile_sampling)
         self.primary = next(iter(streams))
         if fusion == "concat":
             # one shared set of blocks (the primary stream's); the others keep embedder + final layer
@@ -466,6 +467,23 @@ class AdaWorldPolicy(TensorDictModuleBase):
             return euler_sample(self._cached_velocity(flow, state, text), flow, steps, generator)
         return euler_sample(lambda f, t: self.velocity(f, t, state, text), flow, steps, generator)
 
+    def compile_sampling(self, enable: bool = True, **compile_kwargs) -> "AdaWorldPolicy":
+        """Run the per-step pass of cached sampling (the target tokens through every block,
+        attending to the cached known keys/values) through :func:`torch.compile`; eager stays the
+        fallback (``enable=False`` restores it).
+
+        Only used with ``known_attends_known`` (the cached path). The first chunk of each batch
+        size compiles (tens of seconds on CPU); afterwards the per-step cost drops (``small``, batch
+        1, one core: see ``benchmarks/bench_latency.py --compile``). Outputs match eager up to
+        floating-point reassociation. Needs a C++ compiler on CPU (Inductor).
+        """
+        if not enable:
+            self._step_blocks = run_blocks
+            return self
+        kwargs = {"dynamic": False, **compile_kwargs}
+        self._step_blocks = torch.compile(run_blocks, **kwargs)
+        return self
+
     def _cached_velocity(self, flow: Flow, state, text):
         """A velocity function that runs only the target tokens through the blocks, attending to
         the known tokens' cached keys/values (computed here, once)."""
@@ -493,7 +511,7 @@ class AdaWorldPolicy(TensorDictModuleBase):
             q_own = torch.cat([torch.full((s.tokens.shape[1],), i) for i, s in zip(active, tgt)])
             mask = owner_mask(q_own, torch.cat([k_own, q_own]), fusion,
                               torch.cat([torch.ones_like(k_own), torch.zeros_like(q_own)]))
-            outs_t = run_blocks([block_lists[i] for i in active], tgt, mask, past_kv=cache)
+            outs_t = self._step_blocks([block_lists[i] for i in active], tgt, mask, past_kv=cache)
             outs = [scatter_groups(torch.zeros_like(st.tokens), target_idx[i], o, st)  # known groups: unused
                     for i, st, o in zip(active, sts_t, outs_t)]
             v = self._heads(names_t, outs, own_t)

@@ -27,7 +27,9 @@ parameters) and one discrepancy measurement. Figures on a shared machine are noi
 from __future__ import annotations
 
 import argparse
+import copy
 import statistics
+import threading
 import time
 
 import torch
@@ -76,6 +78,28 @@ def run(policy, hook, *, steps: int, warmup: int, n_action_steps: int, image_siz
             times.append(time.perf_counter() - t)
     env.close()
     return times
+
+
+def thread_speedup(fn, repeats: int = 3) -> float:
+    """(time of ``fn`` twice, one after the other) / (time of ``fn`` in two threads at once)."""
+    import threading
+
+    fn()
+    start = time.perf_counter()
+    for _ in range(2 * repeats):
+        fn()
+    serial = time.perf_counter() - start
+
+    def loop():
+        for _ in range(repeats):
+            fn()
+
+    start = time.perf_counter()
+    worker = threading.Thread(target=loop)
+    worker.start()
+    loop()
+    worker.join()
+    return serial / (time.perf_counter() - start)
 
 
 def main() -> None:
@@ -136,6 +160,16 @@ def main() -> None:
           f"no discrepancy {(chunk + upd) / chunk:.3f}")
     print(f"\none plan (mode I, {args.num_steps} steps): {ms(plan.times):.1f} ms;  one online update: "
           f"{ms(update.times):.1f} ms;  one discrepancy measurement ({args.num_steps} steps): {ms(full):.1f} ms (medians)")
+    # how much two threads can overlap here: the ceiling of the background modes' gain
+    a = torch.randn(1024, 1024)
+    twin = copy.deepcopy(policy)
+    obs = add_init_tracker(make_pusht_env(image_size=args.image_size, history=policy.horizons.history,
+                                          seed=args.seed)).reset()
+    mm = thread_speedup(lambda: [a @ a for _ in range(20)])
+    plans = thread_speedup(lambda: (policy if threading.current_thread() is threading.main_thread() else twin).act(
+        obs.clone(False), num_steps=args.num_steps))
+    print(f"two threads at once vs one after the other: 1024² matmuls {mm:.2f}x, planning {plans:.2f}x "
+          "(2.0 = two free cores)")
 
 
 if __name__ == "__main__":

@@ -216,6 +216,20 @@ def test_trainer_rejects_bad_arguments():
         make_logger("neptune", "/tmp")
 
 
+def test_fused_adamw_is_opt_in_and_steps_like_the_default():
+    params = [torch.nn.Parameter(torch.linspace(-1, 1, 7)) for _ in range(2)]
+    default = B.make_optimizer({"optim": {"lr": 1e-2}}, [params[0]])
+    fused = B.make_optimizer({"optim": {"lr": 1e-2, "fused": True}}, [params[1]])
+    assert not default.defaults["fused"] and fused.defaults["fused"]
+    for _ in range(3):
+        for p, opt in zip(params, (default, fused)):
+            opt.zero_grad()
+            (p ** 2).sum().backward()
+            opt.step()
+    torch.testing.assert_close(params[0], params[1], rtol=1e-5, atol=1e-6)
+    assert not torch.equal(params[0].detach(), torch.linspace(-1, 1, 7))
+
+
 # ------------------------------------------------------------------------------------- tokenizer
 def test_tokenizer_training_lowers_reconstruction_and_is_cached(tmp_path):
     g = torch.Generator().manual_seed(0)

@@ -33,8 +33,9 @@ waits for that work and copies the shadow's adapters into the acting policy. The
 same sequence of measurements and updates as the synchronous hook; the acting policy lags it by
 exactly one chunk (chunk k+1 is planned with the adapters updated on the transitions completed up
 to chunk k−1), whatever the timing, so runs stay reproducible. With one torch thread per Python
-thread, the adaptation then costs the control loop only the time by which it exceeds one chunk of
-planning and execution (measured in ``benchmarks/bench_adaol_overhead.py``)::
+thread and a spare core, the adaptation then costs the control loop only the time by which it
+exceeds one chunk of planning and execution; on this project's 2-vCPU machine two busy threads
+overlap only 1.3-1.5x (measured in ``benchmarks/bench_adaol_overhead.py``)::
 
     control thread:  plan k+1 ─ execute k+1 ─ observe(k+1): wait ▸ publish ▸ submit ─ plan k+2 ...
     worker thread:   measure + update on chunk k ────┘                      └─ measure + update on k+1

@@ -503,21 +503,17 @@ class AdaWorldPolicy(TensorDictModuleBase):
                            owner_mask(k_own, k_own, fusion, torch.ones_like(k_own)), return_kv=True)[1]
 
         active_names = [names[i] for i in active]
-        step_mask: list = []  # the target pass's mask: the same at every step, built on the first
 
         def velocity(f: Flow, t: torch.Tensor) -> dict[str, torch.Tensor]:
             # only the streams with targets are embedded and decoded; a known-only stream's velocity is unused
             names_t, sts_t, own_t, _ = self._tokens({n: f[n] for n in active_names}, t, state, text)
-            # a stream whose groups are all targets (the action chunk in mode I) is used as is
-            whole = [target_idx[i].numel() == st.emb.shape[1] for i, st in zip(active, sts_t)]
-            tgt = [st if w else select_groups(st, target_idx[i]) for i, st, w in zip(active, sts_t, whole)]
-            if not step_mask:
-                q_own = torch.cat([torch.full((s.tokens.shape[1],), i) for i, s in zip(active, tgt)])
-                step_mask.append(owner_mask(q_own, torch.cat([k_own, q_own]), fusion,
-                                            torch.cat([torch.ones_like(k_own), torch.zeros_like(q_own)])))
-            outs_t = self._step_blocks([block_lists[i] for i in active], tgt, step_mask[0], past_kv=cache)
-            outs = [o if w else scatter_groups(torch.zeros_like(st.tokens), target_idx[i], o, st)  # known groups: unused
-                    for i, st, o, w in zip(active, sts_t, outs_t, whole)]
+            tgt = [select_groups(st, target_idx[i]) for i, st in zip(active, sts_t)]
+            q_own = torch.cat([torch.full((s.tokens.shape[1],), i) for i, s in zip(active, tgt)])
+            mask = owner_mask(q_own, torch.cat([k_own, q_own]), fusion,
+                              torch.cat([torch.ones_like(k_own), torch.zeros_like(q_own)]))
+            outs_t = self._step_blocks([block_lists[i] for i in active], tgt, mask, past_kv=cache)
+            outs = [scatter_groups(torch.zeros_like(st.tokens), target_idx[i], o, st)  # known groups: unused
+                    for i, st, o in zip(active, sts_t, outs_t)]
             v = self._heads(names_t, outs, own_t)
             return {n: v[n] if n in v else torch.zeros_like(f[n][0]) for n in f}
 

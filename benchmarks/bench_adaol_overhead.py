@@ -127,7 +127,6 @@ def main() -> None:
     plan = Timed(policy, "act")
     update = Timed(hook, "update")
     measure = Timed(hook, "discrepancy")
-    Timed(background, "update"), Timed(background, "discrepancy")  # (not mixed into the sync figures)
     common = dict(steps=args.steps, warmup=args.warmup, n_action_steps=args.n_action_steps,
                   image_size=args.image_size, seed=args.seed)
     rows = []

@@ -504,7 +504,6 @@ class TestBackgroundAdaptation:
             assert all(torch.equal(p, q) for p, q in zip(lora_parameters(bg_policy), expected))
             bg.wait()
             snapshots.append([p.detach().clone() for p in bg.params])
-            bg._job = None  # (already waited) keep the next observe's wait a no-op
             assert stats["samples"] == (4 * i)
         bg.end_episode(), sync.end_episode()
         # the learner did exactly what the synchronous hook did (same transitions, same order)

@@ -36,6 +36,8 @@ Config fields read here (``recipes/pusht/config.yaml`` documents each one):
 from __future__ import annotations
 
 import dataclasses
+import hashlib
+import json
 import os
 
 # mujoco fixes its GL backend when first imported, and `import torchrl.envs` imports it: headless
@@ -593,24 +595,47 @@ def make_methods(cfg: Any, policy, storage=None) -> dict[str, Any]:
     return methods
 
 
-def run_evaluation(cfg: Any, methods: Mapping[str, Any], *, progress: bool = True):
+def run_evaluation(cfg: Any, methods: Mapping[str, Any], *, progress: bool = True,
+                   partial_path: str | os.PathLike | None = None, fingerprint: Mapping[str, Any] | None = None):
     """Evaluate ``methods`` in every domain of ``eval.domains`` on :func:`eval_seeds` (plus the random
     baseline when ``eval.random_baseline``): a list of :class:`~awp_rl.evaluation.SuiteRow`.
 
     The score is the per-episode maximum of the reward (PushT) or of ``eval.score_key`` (the
-    contact task: ``coverage``, the erased fraction)."""
+    contact task: ``coverage``, the erased fraction).
+
+    With ``partial_path`` (a JSON file), every finished cell is written there at once (atomically), and the
+    cells of an earlier, interrupted evaluation found there are reused instead of re-run — but only
+    when that file's ``fingerprint`` (what the cells depend on: weights, eval settings) equals this one.
+    """
     from awp_rl.evaluation import evaluate_suite
+    from awp_rl.results import atomic_write_text, load_results
 
     cfg = as_config(cfg)
     h = _horizons(cfg)
     demo_first = int(_get(cfg, "data.first_seed", 100_000))
+    fingerprint = json.loads(json.dumps(dict(fingerprint or {}), default=str))
+    completed, on_row, done = [], None, []
+    if partial_path is not None:
+        partial_path = Path(partial_path)
+        if partial_path.exists():
+            rows, meta = load_results(partial_path)
+            if meta.get("fingerprint") == fingerprint:
+                completed = rows
+            elif progress:
+                print(f"[eval] {partial_path}: from other weights or evaluation settings, not reused", flush=True)
+
+        def on_row(row):
+            done.append(row)
+            payload = {"meta": {"fingerprint": fingerprint}, "rows": [r.to_dict() for r in done]}
+            atomic_write_text(partial_path, json.dumps(payload, default=str) + "\n")
+
     return evaluate_suite(
         methods, make_domains(cfg), eval_seeds(cfg),
         n_action_steps=int(_get(cfg, "eval.n_action_steps", max(1, h.horizon // 2))),
         max_steps=int(_get(cfg, "eval.max_steps", _get(cfg, "env.max_steps", 300))),
         num_envs=int(_get(cfg, "eval.num_envs", 1)), include_random=bool(_get(cfg, "eval.random_baseline", True)),
         progress=progress, demo_seeds=range(demo_first, demo_first + int(_get(cfg, "data.n_episodes", 40))),
-        score_key=_get(cfg, "eval.score_key", None),
+        score_key=_get(cfg, "eval.score_key", None), on_row=on_row, completed=completed,
     )
 
 
@@ -637,6 +662,19 @@ def write_report(cfg: Any, rows, meta: Mapping[str, Any] | None = None,
     except ImportError:  # matplotlib (extra "plots") not installed: the table and JSON are enough
         pass
     return paths
+
+
+def state_digest(module: torch.nn.Module) -> str:
+    """SHA-1 of a module's state dict (names, dtypes, shapes and bytes): which weights were evaluated."""
+    h = hashlib.sha1()
+    for name, value in sorted(module.state_dict().items()):
+        if isinstance(value, torch.Tensor):
+            t = value.detach().cpu().contiguous()
+            h.update(f"{name}:{t.dtype}:{tuple(t.shape)}".encode())
+            h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes())
+        else:
+            h.update(f"{name}:{value!r}".encode())
+    return h.hexdigest()
 
 
 def output_dir(cfg: Any) -> Path:
@@ -708,7 +746,14 @@ def run_recipe(cfg: Any) -> dict[str, Any]:
     if info.is_main:
         t = time.perf_counter()
         methods = make_methods(cfg, trainer.eval_policy.cpu(), storage)
-        rows = run_evaluation(cfg, methods, progress=True)
+        # every finished cell goes to the partial file; resume=true reuses those of an interrupted
+        # evaluation of the same weights with the same evaluation settings
+        partial_path = output_dir(cfg) / "eval_partial.json"
+        if not _get(cfg, "resume", False):
+            partial_path.unlink(missing_ok=True)
+        fingerprint = {"weights": state_digest(trainer.eval_policy), "seed": _get(cfg, "seed", 0),
+                       **{k: _plain(_get(cfg, k, None)) for k in ("env", "eval", "baselines")}}
+        rows = run_evaluation(cfg, methods, progress=True, partial_path=partial_path, fingerprint=fingerprint)
         timings["eval_s"] = time.perf_counter() - t
         timings["total_s"] = time.perf_counter() - t_start
         meta = {"timings_s": timings, "demo_steps": len(storage), "parameters": policy.parameter_counts(),
@@ -718,6 +763,7 @@ def run_recipe(cfg: Any) -> dict[str, Any]:
                           "world_size": info.world_size}}
         trials = {r.domain: r.result.info["trials"] for r in rows if r.method == "AWP(ol)" and "trials" in r.result.info}
         paths = write_report(cfg, rows, meta, adaol_trials=trials)
+        partial_path.unlink(missing_ok=True)  # the report holds every cell now
         print(f"\n{results_table(rows, sem=True)}\n", flush=True)
         print(f"[done] {timings['total_s'] / 60:.1f} min; table: {paths['md']}", flush=True)
         result = {"rows": [r.to_dict() for r in rows], "timings_s": timings}

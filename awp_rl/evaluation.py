@@ -566,10 +566,23 @@ def _as_method(name: str, spec) -> Method:
     raise TypeError(f"method {name!r}: expected a Method, a policy or an evaluate callable, got {type(spec).__name__}")
 
 
+def _evaluate_cell(method: Method, domain: str, factory: EnvFactory, seeds: list[int], *, n_action_steps: int,
+                   max_steps: int, num_envs: int, **kwargs) -> EvalResult:
+    common = dict(kwargs, max_steps=max_steps, num_envs=num_envs, method=method.name, domain=domain)
+    steps = method.n_action_steps or n_action_steps
+    if method.policy is not None:
+        return evaluate_policy(method.policy, factory, seeds, n_action_steps=steps, num_steps=method.num_steps, **common)
+    result = method.evaluate(factory, seeds, n_action_steps=steps, num_steps=method.num_steps, **common)
+    result.info.setdefault("method", method.name)
+    result.info.setdefault("domain", domain)
+    return result
+
+
 def evaluate_suite(methods: Mapping[str, Any] | Sequence[Method], domains: Mapping[str, EnvFactory],
                    seeds: Iterable[int], *, n_action_steps: int, max_steps: int, num_envs: int = 1,
                    include_random: bool = True, progress: bool = True,
-                   on_row: Callable[[SuiteRow], None] | None = None, **kwargs) -> list[SuiteRow]:
+                   on_row: Callable[[SuiteRow], None] | None = None, completed: Iterable[SuiteRow] = (),
+                   **kwargs) -> list[SuiteRow]:
     """Evaluate every method in every domain on the same seeds (a results table, row by row).
 
     Args:
@@ -583,6 +596,8 @@ def evaluate_suite(methods: Mapping[str, Any] | Sequence[Method], domains: Mappi
         include_random: add the random baseline (``"random"``) unless a method has that name.
         progress: print one line per finished cell.
         on_row: called with each :class:`SuiteRow` as soon as it is done (e.g. to save partial results).
+        completed: rows of an interrupted run (e.g. :func:`awp_rl.results.load_results` of a partial
+            file): a cell with the same method, domain and seeds is taken from here, not re-run.
         **kwargs: passed to :func:`evaluate_policy` / the evaluate callables (``success_key`` ...).
     """
     seeds = check_eval_seeds(seeds, kwargs.get("demo_seeds"))
@@ -592,23 +607,21 @@ def evaluate_suite(methods: Mapping[str, Any] | Sequence[Method], domains: Mappi
         specs.append(random_method())
     if not domains:
         raise ValueError("evaluate_suite needs at least one domain")
+    done = {(r.method, r.domain): r for r in completed if sorted(e.seed for e in r.result.episodes) == sorted(seeds)}
     rows = []
     for method in specs:
         for domain, factory in domains.items():
-            common = dict(kwargs, max_steps=max_steps, num_envs=num_envs, method=method.name, domain=domain)
-            steps = method.n_action_steps or n_action_steps
-            if method.policy is not None:
-                result = evaluate_policy(method.policy, factory, seeds, n_action_steps=steps,
-                                         num_steps=method.num_steps, **common)
-            else:
-                result = method.evaluate(factory, seeds, n_action_steps=steps, num_steps=method.num_steps, **common)
-                result.info.setdefault("method", method.name)
-                result.info.setdefault("domain", domain)
-            row = SuiteRow(method.name, domain, result)
+            row = done.get((method.name, domain))
+            reused = row is not None
+            if not reused:
+                result = _evaluate_cell(method, domain, factory, seeds, n_action_steps=n_action_steps,
+                                        max_steps=max_steps, num_envs=num_envs, **kwargs)
+                row = SuiteRow(method.name, domain, result)
             rows.append(row)
             if progress:
-                print(f"[eval] {method.name:>28s} | {domain:<10s} score {result.score:.3f} "
-                      f"success {result.success_rate:.2f} ({result.n_episodes} seeds, {result.wall_time_s:.0f}s)",
+                r = row.result
+                print(f"[eval] {method.name:>28s} | {domain:<10s} score {r.score:.3f} success {r.success_rate:.2f} "
+                      f"({r.n_episodes} seeds, {r.wall_time_s:.0f}s{', from the partial results' if reused else ''})",
                       flush=True)
             if on_row is not None:
                 on_row(row)

@@ -200,3 +200,49 @@ def test_adaol_rows_come_from_the_protocol_and_leave_the_policy_untouched(tmp_pa
     assert "AdaOL (AWP(ol) vs AWP" in paths["md"].read_text()
     if importlib.util.find_spec("matplotlib") is not None:
         assert plot_adaol_trials({"original": trials}, tmp_path / "adaol.png").stat().st_size > 1000
+
+
+def test_run_evaluation_resumes_from_the_partial_file(tmp_path):
+    """Every finished cell is saved at once; an interrupted evaluation re-runs only the missing cells,
+    and only for the same weights and settings (the fingerprint)."""
+    from awp_rl.builders import run_evaluation, state_digest
+    from awp_rl.results import load_results
+
+    calls = []
+
+    def method(value, fail_on=None):
+        def evaluate(factory, seeds, *, domain, **kwargs):
+            calls.append(domain)
+            if domain == fail_on:
+                raise RuntimeError("killed")
+            return EvalResult.from_episodes([EpisodeRecord(s, value, False, 1) for s in seeds], 0.0)
+        return {"m": Method("m", evaluate=evaluate)}
+
+    cfg = {"env": {"name": "pusht"}, "eval": {"domains": ["original", "light", "texture"], "n_episodes": 2,
+                                              "random_baseline": False}}
+    path = tmp_path / "eval_partial.json"
+    with pytest.raises(RuntimeError, match="killed"):
+        run_evaluation(cfg, method(0.5, fail_on="texture"), progress=False, partial_path=path, fingerprint={"w": "a"})
+    assert [r.domain for r in load_results(path)[0]] == ["original", "light"]
+
+    calls.clear()
+    rows = run_evaluation(cfg, method(0.7), progress=False, partial_path=path, fingerprint={"w": "a"})
+    assert calls == ["texture"]
+    assert [(r.domain, r.result.score) for r in rows] == [("original", 0.5), ("light", 0.5), ("texture", 0.7)]
+    assert len(load_results(path)[0]) == 3
+
+    calls.clear()  # other weights: nothing reused
+    rows = run_evaluation(cfg, method(0.7), progress=False, partial_path=path, fingerprint={"w": "b"})
+    assert calls == ["original", "light", "texture"] and {r.result.score for r in rows} == {0.7}
+
+    calls.clear()  # other seeds: nothing reused either
+    cfg["eval"]["n_episodes"] = 3
+    run_evaluation(cfg, method(0.7), progress=False, partial_path=path, fingerprint={"w": "b"})
+    assert calls == ["original", "light", "texture"]
+
+    policy = _tiny_policy()
+    digest = state_digest(policy)
+    assert digest == state_digest(_tiny_policy())
+    with torch.no_grad():
+        next(policy.parameters()).view(-1)[0] += 1e-3
+    assert state_digest(policy) != digest

@@ -12,8 +12,11 @@ Three models per row, with identical weights:
     once per chunk, only the action tokens run per step). Its outputs equal ``masked`` (tested in
     tests/test_known_token_cache.py); the ratio masked/cached is the caching speed-up;
   - ``cached+compile`` (with ``--compile``): ``cached`` after ``policy.compile_sampling()`` (the
-    per-step target pass through torch.compile; compiling happens in the warm-up call, its time
-    is printed separately).
+    known-token pass and the per-step target pass through torch.compile, weights live; compiling
+    happens in the warm-up call, its time is printed separately);
+  - ``inference`` (with ``--inference``): ``masked.for_inference()``, the frozen deployment copy:
+    bf16 weights, both passes compiled with the weights folded in (Inductor ``freezing``) and
+    ``max_autotune`` (its own bf16 whatever the row's dtype).
 
 Shapes are the PushT recipe's (64² frames, pixel-patch tokenizer of patch 8: 16 world-model tokens
 per frame, action horizon 16); ``--histories`` sets T_c (the recipe uses 2; the paper's PushT 5).
@@ -23,8 +26,10 @@ the 16 planned actions, then replans), ignoring the env's own step time.
 from __future__ import annotations
 
 import argparse
+import copy
 import os
 import sys
+import time
 
 import torch
 
@@ -32,7 +37,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import _common as C  # noqa: E402
 
 
-def actors(policy, masked, td, steps: int, bf16: bool, compiled=None):
+def actors(policy, masked, td, steps: int, bf16: bool, compiled=None, inference=None):
     """Callables sampling one chunk: {"unmasked", "masked", "cached"} -> fn()."""
     from awp_rl.modules.sampler import euler_sample
 
@@ -57,6 +62,8 @@ def actors(policy, masked, td, steps: int, bf16: bool, compiled=None):
     fns = {"unmasked": act(policy), "masked": masked_uncached, "cached": act(masked)}
     if compiled is not None:
         fns["cached+compile"] = act(compiled)
+    if inference is not None:
+        fns["inference"] = act(inference)
     return fns
 
 
@@ -74,6 +81,8 @@ def main(argv=None) -> None:
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--clock", choices=["wall", "cpu"], default="wall")
     parser.add_argument("--compile", action="store_true", help="add the cached+compile column (torch.compile)")
+    parser.add_argument("--inference", action="store_true",
+                        help="add the inference column (for_inference(): bf16, frozen, compiled, max-autotune)")
     args = parser.parse_args(argv)
     threads = C.set_threads(args.threads)
     print(C.machine_line(threads))
@@ -85,27 +94,30 @@ def main(argv=None) -> None:
         masked = C.make_policy(args.preset, known_attends_known=True, **kw).eval()
         masked.load_state_dict(policy.state_dict())
         td = C.make_batch(policy, 1, args.image_size, future=False)[0]
-        compiled = None
+        compiled = inference = None
         if args.compile:
-            import copy
-            import time
-
             compiled = copy.deepcopy(masked).compile_sampling()
             start = time.perf_counter()
             compiled.act(td.clone(False), num_steps=2)
             print(f"T_c={history}: compile (first chunk) {time.perf_counter() - start:.1f} s wall")
+        if args.inference:
+            start = time.perf_counter()
+            inference = masked.for_inference()
+            inference.act(td.clone(False), num_steps=2)
+            print(f"T_c={history}: for_inference() + compile (first chunk) {time.perf_counter() - start:.1f} s wall")
         tokens[history] = C.token_counts(policy, args.image_size)
         for dt in args.dtypes:
             for steps in args.steps:
-                fns = actors(policy, masked, td, steps, dt == "bf16", compiled)
+                fns = actors(policy, masked, td, steps, dt == "bf16", compiled, inference)
                 ms = {k: 1e3 * C.timeit(fn, repeats=args.repeats, warmup=1).clock(args.clock) for k, fn in fns.items()}
-                best = ms.get("cached+compile", ms["cached"])
+                extra = [ms[k] for k in ("cached+compile", "inference") if k in ms]
+                best = min([ms["cached"], *extra])
                 rows.append([history, dt, steps, ms["unmasked"], ms["masked"], ms["cached"], ms["masked"] / ms["cached"],
-                             ms["unmasked"] / ms["cached"]] + ([best] if compiled is not None else [])
-                            + [1e3 / best, args.n_action_steps * 1e3 / best])
+                             ms["unmasked"] / ms["cached"], *extra, 1e3 / best, args.n_action_steps * 1e3 / best])
     headers = ["T_c", "dtype", "steps", "unmasked ms", "masked ms", "cached ms", "masked/cached", "unmasked/cached"]
     headers += ["cached+compile ms"] if args.compile else []
-    headers += ["chunks/s", f"control Hz ({args.n_action_steps}/chunk)"]
+    headers += ["inference ms"] if args.inference else []
+    headers += ["chunks/s (best)", f"control Hz ({args.n_action_steps}/chunk, best)"]
     print(C.table(headers, rows, title=f"mode-I latency per chunk, {args.preset}, batch 1, {args.clock} clock"))
     for history, counts in tokens.items():
         print(f"tokens per sample at T_c={history}: {counts}  (cached: {counts.get('wm_known', 0) + counts.get('force_known', 0)} "

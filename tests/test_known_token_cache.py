@@ -73,6 +73,48 @@ def test_compiled_sampling_matches_eager():
     policy.compile_sampling()
     compiled = policy.act(td.clone(), num_steps=3, generator=torch.Generator().manual_seed(0))["action"]
     torch.testing.assert_close(compiled, eager, rtol=1e-5, atol=1e-5)
-    assert policy._step_blocks is not run_blocks
+    assert policy._step_blocks is not run_blocks and policy._known_blocks is not run_blocks
     policy.compile_sampling(False)
-    assert policy._step_blocks is run_blocks
+    assert policy._step_blocks is run_blocks and policy._known_blocks is run_blocks
+
+
+def _rel_err(a, b):
+    return float((a - b).abs().max() / b.abs().max())
+
+
+@pytest.mark.parametrize("mode", ["act", "imagine"])
+def test_inference_copy_in_bf16_is_close_and_detached(mode):
+    """``for_inference``: a bf16 snapshot whose chunks are fp32 and within bf16 rounding of the fp32 policy's;
+    the source policy is untouched (still fp32, trainable) and later changes to it do not reach the copy."""
+    policy = _make_policy("mmsa").eval()
+    td = _make_td(2)
+    fast = policy.for_inference(compile=False)
+    key = "action" if mode == "act" else ("next", "latents_imagined")
+    run = lambda m: getattr(m, mode)(td.clone(), num_steps=3, generator=torch.Generator().manual_seed(0))[key]
+    ref, out = run(policy), run(fast)
+    assert out.dtype == torch.float32 and out.shape == ref.shape
+    assert _rel_err(out, ref) < 0.05, _rel_err(out, ref)
+    assert 0 < _rel_err(out, ref)  # it did run in bf16
+    assert {p.dtype for p in fast.streams.parameters()} == {torch.bfloat16}
+    assert all(not p.requires_grad for p in fast.parameters())
+    assert {p.dtype for p in policy.parameters()} == {torch.float32}
+    assert all(p.requires_grad for p in policy.streams.parameters())
+    with torch.no_grad():
+        next(policy.streams.parameters()).add_(1.0)
+    torch.testing.assert_close(run(fast), out)  # a snapshot
+
+
+@pytest.mark.filterwarnings("ignore:`torch.jit.script_method` is deprecated:DeprecationWarning")
+def test_compiled_inference_copy_folds_its_weights_and_guards_them():
+    """``for_inference(dtype=None)``: fp32, compiled with frozen weights: eager's chunk; changing the copy's
+    weights afterwards raises instead of silently acting with the folded old ones."""
+    policy = _make_policy("mmsa").eval()
+    td = _make_td(2)
+    eager = policy.act(td.clone(), num_steps=3, generator=torch.Generator().manual_seed(0))["action"]
+    fast = policy.for_inference(dtype=None, max_autotune=False)
+    compiled = fast.act(td.clone(), num_steps=3, generator=torch.Generator().manual_seed(0))["action"]
+    torch.testing.assert_close(compiled, eager, rtol=1e-4, atol=1e-4)
+    with torch.no_grad():
+        next(fast.streams.parameters()).mul_(2.0)
+    with pytest.raises(RuntimeError, match="for_inference"):
+        fast.act(td.clone(), num_steps=3)

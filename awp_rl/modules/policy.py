@@ -156,7 +156,10 @@ class AdaWorldPolicy(TensorDictModuleBase):
         self.keys = keys or AWPKeys()
         self.t_known = t_known
         self.known_attends_known = known_attends_known
-        self._step_blocks = run_blocks  # the per-step target pass of cached sampling (see compile_sampling)
+        # the two passes of cached sampling: known tokens once per chunk, targets every step (compile_sampling)
+        self._known_blocks = self._step_blocks = run_blocks
+        self._autocast_dtype: torch.dtype | None = None  # an inference copy in reduced precision (for_inference)
+        self._frozen_versions: int | None = None  # weight versions an inference copy was compiled with
         self.primary = next(iter(streams))
         if fusion == "concat":
             # one shared set of blocks (the primary stream's); the others keep embedder + final layer
@@ -332,7 +335,17 @@ class AdaWorldPolicy(TensorDictModuleBase):
         return next(self.parameters()).device
 
     def _dtype(self) -> torch.dtype:
+        """The dtype inputs are read in: the parameters' (a float64 model reads float64); float32 for an
+        inference copy in reduced precision, whose autocast does the casting (states stay exact)."""
+        if self._autocast_dtype is not None:
+            return torch.float32
         return next(p.dtype for p in self.parameters() if p.is_floating_point())
+
+    def _compute(self):
+        """Autocast to the streams' dtype for an inference copy in reduced precision, else nothing."""
+        if self._autocast_dtype is None:
+            return _nullcontext()
+        return torch.autocast(self._device().type, dtype=self._autocast_dtype)
 
     def prepare(self, td: TensorDictBase, *, future: bool = False, action: bool = False,
                 keys: AWPKeys | None = None) -> Prepared:
@@ -468,21 +481,63 @@ class AdaWorldPolicy(TensorDictModuleBase):
         return euler_sample(lambda f, t: self.velocity(f, t, state, text), flow, steps, generator)
 
     def compile_sampling(self, enable: bool = True, **compile_kwargs) -> "AdaWorldPolicy":
-        """Run the per-step pass of cached sampling (the target tokens through every block,
-        attending to the cached known keys/values) through :func:`torch.compile`; eager stays the
-        fallback (``enable=False`` restores it).
+        """Run the two passes of cached sampling (the known tokens once per chunk; the target tokens
+        every step, attending to the cached known keys/values) through :func:`torch.compile`; eager
+        stays the fallback (``enable=False`` restores it).
 
         Only used with ``known_attends_known`` (the cached path). The first chunk of each batch
         size compiles (tens of seconds on CPU); afterwards the per-step cost drops (``small``, batch
         1, one core: see ``benchmarks/bench_latency.py --compile``). Outputs match eager up to
-        floating-point reassociation. Needs a C++ compiler on CPU (Inductor).
+        floating-point reassociation. Needs a C++ compiler on CPU (Inductor). The weights stay live
+        (training and AdaOL updates are seen); :meth:`for_inference` is the faster, frozen variant.
         """
         if not enable:
-            self._step_blocks = run_blocks
+            self._known_blocks = self._step_blocks = run_blocks
             return self
         kwargs = {"dynamic": False, **compile_kwargs}
+        self._known_blocks = torch.compile(run_blocks, **kwargs)
         self._step_blocks = torch.compile(run_blocks, **kwargs)
         return self
+
+    def for_inference(self, dtype: torch.dtype | None = torch.bfloat16, compile: bool = True,
+                      **compile_options) -> "AdaWorldPolicy":
+        """A frozen copy of this policy for acting fast (deployment, evaluation of a fixed policy).
+
+        The copy's streams hold their weights in ``dtype`` and compute under autocast (the tokenizer,
+        the normalisers and the Euler integration stay fp32; ``None`` or fp32 keeps fp32 weights).
+        With ``compile`` the cached-sampling passes go through Inductor with the weights folded into
+        the graph as constants (``freezing``: weights pre-packed for the CPU GEMM kernels) and
+        ``max_autotune`` (``compile_options`` override these Inductor options). On CPU these make
+        bf16 pay off at batch 1: ``small``, 10 steps, one core, bf16 + freezing + max-autotune
+        ~5.7 ms per step vs ~13 ms eager fp32 (``benchmarks/bench_latency.py --inference``).
+        Compiling applies to cached sampling, i.e. ``known_attends_known`` models.
+
+        It is a snapshot: its parameters do not require grad, later changes to this policy
+        (training, AdaOL) do not reach it, and changing its own weights after compiling raises in
+        :meth:`act` (the compiled graphs hold the old values). Outputs differ from this policy's by
+        the rounding of ``dtype`` (bf16: ~1e-2 relative on the velocities).
+        """
+        import copy
+
+        fast = copy.deepcopy(self).eval().requires_grad_(False)
+        if dtype is not None and dtype != torch.float32:
+            for name, child in fast.named_children():
+                if name not in ("tokenizer", "normalizers"):
+                    child.to(dtype)
+            fast._autocast_dtype = dtype
+        if compile:
+            quiet = {"autotune_num_choices_displayed": 0, "max_autotune_report_choices_stats": False}
+            fast.compile_sampling(options={"freezing": True, "max_autotune": True, **quiet, **compile_options})
+            fast._frozen_versions = fast._weight_versions()
+        return fast
+
+    def _weight_versions(self) -> int:
+        return sum(t._version for t in (*self.parameters(), *self.buffers()))
+
+    def _check_frozen(self) -> None:
+        if self._frozen_versions is not None and self._weight_versions() != self._frozen_versions:
+            raise RuntimeError("AdaWorldPolicy: the weights of this for_inference() copy changed after it was "
+                               "compiled (its graphs hold the old values); make a new copy with for_inference()")
 
     def _cached_velocity(self, flow: Flow, state, text):
         """A velocity function that runs only the target tokens through the blocks, attending to
@@ -499,8 +554,8 @@ class AdaWorldPolicy(TensorDictModuleBase):
         known_sts = [select_groups(sts[i], known_idx[i]) for i in with_known]
         # stream index of every token (0 = primary) for the cross-attention rule
         k_own = torch.cat([torch.full((st.tokens.shape[1],), i) for i, st in zip(with_known, known_sts)])
-        cache = run_blocks([block_lists[i] for i in with_known], known_sts,
-                           owner_mask(k_own, k_own, fusion, torch.ones_like(k_own)), return_kv=True)[1]
+        cache = self._known_blocks([block_lists[i] for i in with_known], known_sts,
+                                   owner_mask(k_own, k_own, fusion, torch.ones_like(k_own)), return_kv=True)[1]
 
         active_names = [names[i] for i in active]
 
@@ -528,9 +583,11 @@ class AdaWorldPolicy(TensorDictModuleBase):
     @torch.no_grad()
     def act(self, td: TensorDictBase, num_steps: int | None = None, generator: torch.Generator | None = None) -> TensorDictBase:
         """Mode I: sample the action chunk ``[B, T_a, A]`` into ``keys.action``."""
+        self._check_frozen()
         tdb, squeeze = self._batched(td)
-        p = self.prepare(tdb)
-        out = self.sample(self.flow(p, "act"), p.state, p.text, num_steps, generator)
+        with self._compute():
+            p = self.prepare(tdb)
+            out = self.sample(self.flow(p, "act"), p.state, p.text, num_steps, generator)
         action = self._unnorm("action", out["action"])
         td.set(self.keys.action, action[0] if squeeze else action)
         return td
@@ -539,9 +596,11 @@ class AdaWorldPolicy(TensorDictModuleBase):
     def imagine(self, td: TensorDictBase, num_steps: int | None = None, generator: torch.Generator | None = None,
                 decode: bool = False) -> TensorDictBase:
         """Mode II: given history and ``keys.action``, sample the future latents (and force)."""
+        self._check_frozen()
         tdb, squeeze = self._batched(td)
-        p = self.prepare(tdb, action=self.has("action"))
-        out = self.sample(self.flow(p, "imagine"), p.state, p.text, num_steps, generator)
+        with self._compute():
+            p = self.prepare(tdb, action=self.has("action"))
+            out = self.sample(self.flow(p, "imagine"), p.state, p.text, num_steps, generator)
         results = {}
         if "world_model" in out:
             t_c = p.latents.shape[2]

@@ -1,3 +1,3 @@
 # @package _global_
-# The README's main job: tiny streams, 64² frames, 40 demos, ~10 minutes on 2 CPU cores.
+# The README's main job: the defaults of config.yaml (tiny streams, 32² frames, 80 demos, 4500 steps), ~8.5 minutes here.
 name: main

@@ -105,13 +105,16 @@ def test_inference_copy_in_bf16_is_close_and_detached(mode):
 
 
 @pytest.mark.filterwarnings("ignore:`torch.jit.script_method` is deprecated:DeprecationWarning")
-def test_compiled_inference_copy_folds_its_weights_and_guards_them():
-    """``for_inference(dtype=None)``: fp32, compiled with frozen weights: eager's chunk; changing the copy's
-    weights afterwards raises instead of silently acting with the folded old ones."""
-    policy = _make_policy("mmsa").eval()
+@pytest.mark.parametrize("cached", [True, False])
+def test_compiled_inference_copy_folds_its_weights_and_guards_them(cached):
+    """``for_inference(dtype=None)``: fp32, compiled with frozen weights (the cached passes, or the uncached
+    one of a default model): eager's chunk; changing the copy's weights afterwards raises instead of
+    silently acting with the folded old ones."""
+    policy = _make_policy("mmsa", known_attends_known=cached).eval()
     td = _make_td(2)
     eager = policy.act(td.clone(), num_steps=3, generator=torch.Generator().manual_seed(0))["action"]
     fast = policy.for_inference(dtype=None, max_autotune=False)
+    assert fast._full_blocks is not run_blocks and policy._full_blocks is run_blocks
     compiled = fast.act(td.clone(), num_steps=3, generator=torch.Generator().manual_seed(0))["action"]
     torch.testing.assert_close(compiled, eager, rtol=1e-4, atol=1e-4)
     with torch.no_grad():

@@ -158,6 +158,7 @@ class AdaWorldPolicy(TensorDictModuleBase):
         self.known_attends_known = known_attends_known
         # the two passes of cached sampling: known tokens once per chunk, targets every step (compile_sampling)
         self._known_blocks = self._step_blocks = run_blocks
+        self._full_blocks = run_blocks  # the uncached pass (training and sampling); compiled only in for_inference()
         self._autocast_dtype: torch.dtype | None = None  # an inference copy in reduced precision (for_inference)
         self._frozen_versions: int | None = None  # weight versions an inference copy was compiled with
         self.primary = next(iter(streams))
@@ -465,7 +466,7 @@ class AdaWorldPolicy(TensorDictModuleBase):
         """Predicted velocity of every stream in ``flow`` at flow time ``t`` [B] (targets) / ``t_known`` (known)."""
         names, sts, own, block_lists = self._tokens(flow, t, state, text)
         fusion = "mmsa" if self.fusion == "concat" else self.fusion
-        outs = run_blocks(block_lists, sts, attention_mask(sts, fusion, self.known_attends_known))
+        outs = self._full_blocks(block_lists, sts, attention_mask(sts, fusion, self.known_attends_known))
         return self._heads(names, outs, own)
 
     def sample(self, flow: Flow, state=None, text=None, num_steps: int | None = None,
@@ -505,12 +506,11 @@ class AdaWorldPolicy(TensorDictModuleBase):
 
         The copy's streams hold their weights in ``dtype`` and compute under autocast (the tokenizer,
         the normalisers and the Euler integration stay fp32; ``None`` or fp32 keeps fp32 weights).
-        With ``compile`` the cached-sampling passes go through Inductor with the weights folded into
-        the graph as constants (``freezing``: weights pre-packed for the CPU GEMM kernels) and
+        With ``compile`` the blocks' passes (cached sampling's two, the uncached one) go through
+        Inductor with the weights folded into the graph as constants (``freezing``: weights pre-packed for the CPU GEMM kernels) and
         ``max_autotune`` (``compile_options`` override these Inductor options). On CPU these make
         bf16 pay off at batch 1: ``small``, 10 steps, one core, bf16 + freezing + max-autotune
         ~5.7 ms per step vs ~13 ms eager fp32 (``benchmarks/bench_latency.py --inference``).
-        Compiling applies to cached sampling, i.e. ``known_attends_known`` models.
 
         It is a snapshot: its parameters do not require grad, later changes to this policy
         (training, AdaOL) do not reach it, and changing its own weights after compiling raises in
@@ -527,7 +527,9 @@ class AdaWorldPolicy(TensorDictModuleBase):
             fast._autocast_dtype = dtype
         if compile:
             quiet = {"autotune_num_choices_displayed": 0, "max_autotune_report_choices_stats": False}
-            fast.compile_sampling(options={"freezing": True, "max_autotune": True, **quiet, **compile_options})
+            options = {"freezing": True, "max_autotune": True, **quiet, **compile_options}
+            fast.compile_sampling(options=options)
+            fast._full_blocks = torch.compile(run_blocks, dynamic=False, options=options)
             fast._frozen_versions = fast._weight_versions()
         return fast
 

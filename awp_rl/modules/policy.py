@@ -507,9 +507,9 @@ class AdaWorldPolicy(TensorDictModuleBase):
         The copy's streams hold their weights in ``dtype`` and compute under autocast (the tokenizer,
         the normalisers and the Euler integration stay fp32; ``None`` or fp32 keeps fp32 weights).
         With ``compile`` the blocks' passes (cached sampling's two, the uncached one) go through
-        Inductor with the weights folded into the graph as constants (``freezing``: weights pre-packed for the CPU GEMM kernels) and
-        ``max_autotune`` (``compile_options`` override these Inductor options). On CPU these make
-        bf16 pay off at batch 1: ``small``, 10 steps, one core, bf16 + freezing + max-autotune
+        Inductor with the weights folded into the graph as constants (``freezing``: weights
+        pre-packed for the CPU GEMM kernels) and ``max_autotune`` (``compile_options`` override
+        these Inductor options). On CPU these make bf16 pay off at batch 1: ``small``, 10 steps, one core, bf16 + freezing + max-autotune
         ~5.7 ms per step vs ~13 ms eager fp32 (``benchmarks/bench_latency.py --inference``).
 
         It is a snapshot: its parameters do not require grad, later changes to this policy

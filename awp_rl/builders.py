@@ -664,6 +664,25 @@ def write_report(cfg: Any, rows, meta: Mapping[str, Any] | None = None,
     return paths
 
 
+def write_imagination_grid(cfg: Any, policy, path: str | os.PathLike) -> Path | None:
+    """The paper's qualitative figure: in each domain of ``eval.domains`` (rows, in that order), from
+    the first evaluation seed after one executed chunk, the real frames of the next executed chunk
+    above the policy's imagination of them (mode II, first camera). ``None`` for a policy without a
+    world model."""
+    from awp_rl.evaluation import imagination_rollout
+    from awp_rl.results import save_imagination_grid
+
+    cfg = as_config(cfg)
+    if not policy.has("world_model"):
+        return None
+    seed = eval_seeds(cfg)[0]
+    steps = _get(cfg, "eval.num_steps", None)
+    windows = [imagination_rollout(policy, factory, seed, warmup_steps=policy.horizons.horizon, num_steps=steps,
+                                   generator=torch.Generator().manual_seed(seed))
+               for factory in make_domains(cfg).values()]
+    return save_imagination_grid(torch.cat(windows), path, view=policy.keys.views[0], max_samples=len(windows))
+
+
 def state_digest(module: torch.nn.Module) -> str:
     """SHA-1 of a module's state dict (names, dtypes, shapes and bytes): which weights were evaluated."""
     h = hashlib.sha1()
@@ -764,6 +783,13 @@ def run_recipe(cfg: Any) -> dict[str, Any]:
         trials = {r.domain: r.result.info["trials"] for r in rows if r.method == "AWP(ol)" and "trials" in r.result.info}
         paths = write_report(cfg, rows, meta, adaol_trials=trials)
         partial_path.unlink(missing_ok=True)  # the report holds every cell now
+        try:
+            grid = write_imagination_grid(cfg, trainer.eval_policy, Path(paths["md"]).with_name(
+                f"{_get(cfg, 'name', 'run')}_imagination.png"))
+            if grid is not None:
+                paths["imagination"] = grid
+        except (RuntimeError, ImportError) as exc:  # e.g. an episode too short for a chunk; the table stands
+            print(f"[report] no imagination grid: {exc}", flush=True)
         print(f"\n{results_table(rows, sem=True)}\n", flush=True)
         print(f"[done] {timings['total_s'] / 60:.1f} min; table: {paths['md']}", flush=True)
         result = {"rows": [r.to_dict() for r in rows], "timings_s": timings}

@@ -47,6 +47,8 @@ def test_main_end_to_end_and_resume(recipe, tmp_path):
     assert (tmp_path / "results" / "smoke.md").read_text().startswith("#")
     assert _checkpoint_step(tmp_path) == 3
     assert not (tmp_path / "out" / "eval_partial.json").exists()  # the report holds every cell
+    grid = (tmp_path / "results" / "smoke_imagination.png").read_bytes()  # real vs imagined frames
+    assert grid.startswith(b"\x89PNG")
     assert (tmp_path / "out" / "logs" / "train" / "scalars" / "train" / "loss.csv").is_file()
     # resume with more steps: continues from step 3 (demos reused, no new collection)
     out = _run(f"recipes/{recipe}/main.py", tmp_path, "resume=true", "train.steps=4", "eval.random_baseline=false",

@@ -379,6 +379,7 @@ def make_policy(cfg: Any, *, tokenizer=None, normalizers=None):
         normalizers=normalizers,
         keys=AWPKeys(views=dims["views"]),
         known_attends_known=bool(_get(cfg, "model.known_attends_known", False)),
+        x0_prediction=tuple(_plain(_get(cfg, "model.x0_prediction", [])) or ()),
     )
 
 

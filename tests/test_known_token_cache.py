@@ -42,6 +42,18 @@ class TestKnownTokenCache:
         for name in cached:
             torch.testing.assert_close(cached[name], uncached[name], atol=1e-5, rtol=1e-5)
 
+    def test_cached_equals_uncached_with_x0_prediction(self):
+        """The cached sampler derives the x0-predicting streams' velocity like the uncached one."""
+        policy = _make_policy("mmsa")
+        policy.x0_prediction = ("world_model", "force")
+        p = policy.prepare(_make_td(), action=True)
+        flow = policy.flow(p, "imagine")
+        cached = policy.sample(flow, p.state, None, 4, torch.Generator().manual_seed(0))
+        uncached = euler_sample(lambda f, t: policy.velocity(f, t, p.state, None), flow, 4,
+                                torch.Generator().manual_seed(0))
+        for name in cached:
+            torch.testing.assert_close(cached[name], uncached[name], atol=1e-5, rtol=1e-5)
+
     def test_mask_changes_the_model(self):
         """The block mask is real: without it the known tokens see the targets and outputs differ."""
         masked, full = _make_policy("mmsa", True), _make_policy("mmsa", False)

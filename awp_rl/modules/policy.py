@@ -35,6 +35,7 @@ from awp_rl.modules.tokenizers import Tokenizer
 from awp_rl.modules.world_model import WorldModel
 
 STREAMS = ("world_model", "action", "force")
+X0_T_MIN = 0.05  # x0-prediction: v = (x_t - x0_hat) / max(t, X0_T_MIN)
 
 
 @dataclass(frozen=True)
@@ -95,6 +96,12 @@ class AdaWorldPolicy(TensorDictModuleBase):
         keys: :class:`AWPKeys`.
         t_known: flow time of known tokens (Cosmos conditions at sigma = 1e-4).
         known_attends_known: known tokens attend only to known tokens (allows caching their K/V).
+        x0_prediction: streams whose network outputs the clean sample x0 instead of the velocity
+            (the velocity is derived from it; loss and sampler unchanged). For a world model whose
+            tokens carry more values than its width (pixel patches: 8x8x3x2x2 = 768 values per
+            token into a 64-wide ``tiny`` stream), v = eps - x0 cannot pass through the stream
+            (the noise has full rank) while x0 (clean frames, low-dimensional) can — the argument
+            of Li & He, "Back to Basics: Let Denoising Generative Models Denoise" (2025).
 
     Example:
         >>> import torch
@@ -113,7 +120,7 @@ class AdaWorldPolicy(TensorDictModuleBase):
                  force_predictor: ForcePredictor | None = None, *, tokenizer: Tokenizer | None = None,
                  horizons: Horizons | None = None, fusion: str = "mmsa", num_steps: int = 10,
                  normalizers: nn.ModuleDict | None = None, keys: AWPKeys | None = None, t_known: float = 1e-4,
-                 known_attends_known: bool = False) -> None:
+                 known_attends_known: bool = False, x0_prediction: tuple[str, ...] | list[str] = ()) -> None:
         super().__init__()
         given = {"world_model": world_model, "action": action_expert, "force": force_predictor}
         expected = {"world_model": WorldModel, "action": ActionExpert, "force": ForcePredictor}
@@ -127,6 +134,9 @@ class AdaWorldPolicy(TensorDictModuleBase):
             raise ValueError(f"AdaWorldPolicy: unknown fusion {fusion!r}; expected one of {FUSIONS}")
         if num_steps < 1:
             raise ValueError(f"AdaWorldPolicy: num_steps must be >= 1, got {num_steps}")
+        unknown = [n for n in x0_prediction if n not in streams]
+        if unknown:
+            raise ValueError(f"AdaWorldPolicy: x0_prediction names {unknown}, expected streams of this policy {list(streams)}")
         cfgs = {n: m.cfg for n, m in streams.items()}
         heads = {(c.num_heads, c.head_dim) for c in cfgs.values()}
         if len(heads) > 1:
@@ -156,6 +166,7 @@ class AdaWorldPolicy(TensorDictModuleBase):
         self.keys = keys or AWPKeys()
         self.t_known = t_known
         self.known_attends_known = known_attends_known
+        self.x0_prediction = tuple(x0_prediction)
         # the two passes of cached sampling: known tokens once per chunk, targets every step (compile_sampling)
         self._known_blocks = self._step_blocks = run_blocks
         self._full_blocks = run_blocks  # the uncached pass (training and sampling); compiled only in for_inference()
@@ -212,6 +223,7 @@ class AdaWorldPolicy(TensorDictModuleBase):
             "keys": asdict(self.keys),
             "t_known": self.t_known,
             "known_attends_known": self.known_attends_known,
+            "x0_prediction": list(self.x0_prediction),
             "normalizers": self.normalizers.spec() if hasattr(self.normalizers, "spec") else {},
         }
 
@@ -235,7 +247,8 @@ class AdaWorldPolicy(TensorDictModuleBase):
         return cls(**mods, tokenizer=make_tokenizer(config["tokenizer"]) if config["tokenizer"] else None,
                    horizons=Horizons(**config["horizons"]), fusion=config["fusion"], num_steps=config["num_steps"],
                    normalizers=normalizers, keys=AWPKeys(**keys), t_known=config["t_known"],
-                   known_attends_known=config["known_attends_known"])
+                   known_attends_known=config["known_attends_known"],
+                   x0_prediction=tuple(config.get("x0_prediction", ())))
 
     def _in_keys(self) -> list:
         keys = []
@@ -467,7 +480,18 @@ class AdaWorldPolicy(TensorDictModuleBase):
         names, sts, own, block_lists = self._tokens(flow, t, state, text)
         fusion = "mmsa" if self.fusion == "concat" else self.fusion
         outs = self._full_blocks(block_lists, sts, attention_mask(sts, fusion, self.known_attends_known))
-        return self._heads(names, outs, own)
+        return self._as_velocity(self._heads(names, outs, own), flow, t)
+
+    def _as_velocity(self, out: dict[str, torch.Tensor], flow: Flow, t: torch.Tensor) -> dict[str, torch.Tensor]:
+        """The streams of ``x0_prediction`` output the clean sample ``x0_hat``; their velocity is
+        ``v = (x_t - x0_hat) / t`` (from ``x_t = x0 + t v``), with t clamped at :data:`X0_T_MIN`.
+        Known entries' values are unused either way."""
+        for name in self.x0_prediction:
+            if name in out:
+                x = flow[name][0]
+                tb = t.to(x.dtype).clamp_min(X0_T_MIN).view(-1, *([1] * (x.dim() - 1)))
+                out[name] = (x - out[name].to(x.dtype)) / tb
+        return out
 
     def sample(self, flow: Flow, state=None, text=None, num_steps: int | None = None,
                generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
@@ -571,7 +595,7 @@ class AdaWorldPolicy(TensorDictModuleBase):
             outs_t = self._step_blocks([block_lists[i] for i in active], tgt, mask, past_kv=cache)
             outs = [scatter_groups(torch.zeros_like(st.tokens), target_idx[i], o, st)  # known groups: unused
                     for i, st, o in zip(active, sts_t, outs_t)]
-            v = self._heads(names_t, outs, own_t)
+            v = self._as_velocity(self._heads(names_t, outs, own_t), f, t)
             return {n: v[n] if n in v else torch.zeros_like(f[n][0]) for n in f}
 
         return velocity

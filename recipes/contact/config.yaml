@@ -44,6 +44,7 @@ model:
   with_world_model: true
   with_force: true         # the force predictor stream; false = the "without force predictor" row
   known_attends_known: false
+  x0_prediction: []       # streams predicting the clean sample, e.g. [world_model] (AdaWorldPolicy docs)
 
 loss:
   p_action: 0.9

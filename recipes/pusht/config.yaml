@@ -43,6 +43,7 @@ model:
   num_steps: 10            # Euler sampling steps
   with_world_model: true
   known_attends_known: false
+  x0_prediction: []       # streams predicting the clean sample, e.g. [world_model] (AdaWorldPolicy docs)
 
 loss:
   p_action: 0.9            # probability of mode I per sample (paper: both modes); 1.0 = no world-model loss

@@ -43,7 +43,8 @@ model:
   num_steps: 10            # Euler sampling steps
   with_world_model: true
   known_attends_known: false
-  x0_prediction: []       # streams predicting the clean sample, e.g. [world_model] (AdaWorldPolicy docs)
+  x0_prediction: [world_model]   # streams predicting the clean sample (AdaWorldPolicy docs): the pixel-patch world
+                                 # model cannot pass v's noise through its width; [] = v-prediction (the results before 2026-12-15)
 
 loss:
   p_action: 0.9            # probability of mode I per sample (paper: both modes); 1.0 = no world-model loss

@@ -18,7 +18,7 @@ from typing import Any
 import torch
 
 from awp_rl._io import atomic_write
-from awp_rl.modules.policy import AdaWorldPolicy
+from awp_rl.modules.policy import CONFIG_DEFAULTS, AdaWorldPolicy
 
 FORMAT = "awp_rl.checkpoint"
 VERSION = 1
@@ -107,7 +107,7 @@ def load_checkpoint(path: str | os.PathLike, policy: AdaWorldPolicy | None = Non
         ``(policy, payload)``; ``payload["extra"]`` holds what was saved beside the model.
     """
     payload = read_checkpoint(path, map_location)
-    config = payload["config"]
+    config = {**CONFIG_DEFAULTS, **payload["config"]}  # files written before a config key existed
     if policy is None:
         try:
             policy = AdaWorldPolicy.from_config(config)

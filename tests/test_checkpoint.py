@@ -176,6 +176,23 @@ class TestRefused:
             load_checkpoint(path)
 
 
+def test_checkpoint_from_before_x0_prediction_loads_as_velocity_prediction(tmp_path):
+    """A file written before ``x0_prediction`` existed (no such config key) still resumes: it is a
+    velocity-predicting policy, and loading it into an x0-predicting one is refused by name."""
+    policy = _make_policy()
+    path = save_checkpoint(tmp_path / "awp.pt", policy)
+    payload = torch.load(path, weights_only=False)
+    del payload["config"]["x0_prediction"]
+    payload["checksum"] = ckpt._checksum(payload["config"], payload["state_dict"])
+    torch.save(payload, path)
+    loaded, _ = load_checkpoint(path)
+    assert loaded.x0_prediction == ()
+    _assert_same_outputs(policy, loaded)
+    assert load_checkpoint(path, _make_policy(seed=4))[0].x0_prediction == ()
+    with pytest.raises(CheckpointError, match="x0_prediction"):
+        load_checkpoint(path, _make_policy(x0_prediction=("world_model",)))
+
+
 def test_interrupted_save_keeps_the_previous_file(tmp_path, monkeypatch):
     policy = _make_policy()
     path = save_checkpoint(tmp_path / "awp.pt", policy, extra={"step": 1})

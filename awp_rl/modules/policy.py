@@ -36,6 +36,9 @@ from awp_rl.modules.world_model import WorldModel
 
 STREAMS = ("world_model", "action", "force")
 X0_T_MIN = 0.05  # x0-prediction: v = (x_t - x0_hat) / max(t, X0_T_MIN)
+# keys added to config() after the first checkpoints were written, with the value that reproduces
+# those older files' behaviour (from_config and load_checkpoint fill them in)
+CONFIG_DEFAULTS: dict[str, Any] = {"x0_prediction": []}
 
 
 @dataclass(frozen=True)
@@ -233,6 +236,7 @@ class AdaWorldPolicy(TensorDictModuleBase):
         from awp_rl.data.normalizers import Normalizers
         from awp_rl.modules.tokenizers import make_tokenizer
 
+        config = {**CONFIG_DEFAULTS, **config}
         if normalizers is None:
             normalizers = Normalizers.from_spec(config.get("normalizers") or {})
 
@@ -248,7 +252,7 @@ class AdaWorldPolicy(TensorDictModuleBase):
                    horizons=Horizons(**config["horizons"]), fusion=config["fusion"], num_steps=config["num_steps"],
                    normalizers=normalizers, keys=AWPKeys(**keys), t_known=config["t_known"],
                    known_attends_known=config["known_attends_known"],
-                   x0_prediction=tuple(config.get("x0_prediction", ())))
+                   x0_prediction=tuple(config["x0_prediction"]))
 
     def _in_keys(self) -> list:
         keys = []

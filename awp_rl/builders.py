@@ -36,7 +36,6 @@ Config fields read here (``recipes/pusht/config.yaml`` documents each one):
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import os
 
@@ -685,16 +684,10 @@ def write_imagination_grid(cfg: Any, policy, path: str | os.PathLike) -> Path | 
 
 
 def state_digest(module: torch.nn.Module) -> str:
-    """SHA-1 of a module's state dict (names, dtypes, shapes and bytes): which weights were evaluated."""
-    h = hashlib.sha1()
-    for name, value in sorted(module.state_dict().items()):
-        if isinstance(value, torch.Tensor):
-            t = value.detach().cpu().contiguous()
-            h.update(f"{name}:{t.dtype}:{tuple(t.shape)}".encode())
-            h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes())
-        else:
-            h.update(f"{name}:{value!r}".encode())
-    return h.hexdigest()
+    """CRC-32 (hex) of a module's state dict, as checkpoints check theirs: which weights were evaluated."""
+    from awp_rl.checkpoint import state_crc32
+
+    return f"{state_crc32(module.state_dict()):08x}"
 
 
 def output_dir(cfg: Any) -> Path:

@@ -52,7 +52,11 @@ def save_checkpoint(path: str | os.PathLike, policy: AdaWorldPolicy, extra: dict
 
 def _checksum(config: dict, state_dict: dict) -> int:
     """CRC-32 over the config (as JSON) and every state-dict entry's name, dtype, shape and bytes."""
-    crc = zlib.crc32(json.dumps(config, sort_keys=True).encode())
+    return state_crc32(state_dict, zlib.crc32(json.dumps(config, sort_keys=True).encode()))
+
+
+def state_crc32(state_dict: dict, crc: int = 0) -> int:
+    """CRC-32 (continuing ``crc``) over every state-dict tensor's name, dtype, shape and bytes."""
     for name in sorted(state_dict):
         t = state_dict[name]
         crc = zlib.crc32(f"{name}|{t.dtype}|{tuple(t.shape)}".encode(), crc)

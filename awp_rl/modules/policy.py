@@ -537,8 +537,9 @@ class AdaWorldPolicy(TensorDictModuleBase):
         With ``compile`` the blocks' passes (cached sampling's two, the uncached one) go through
         Inductor with the weights folded into the graph as constants (``freezing``: weights
         pre-packed for the CPU GEMM kernels) and ``max_autotune`` (``compile_options`` override
-        these Inductor options). On CPU these make bf16 pay off at batch 1: ``small``, 10 steps, one core, bf16 + freezing + max-autotune
-        ~5.7 ms per step vs ~13 ms eager fp32 (``benchmarks/bench_latency.py --inference``).
+        these Inductor options). On CPU these make bf16 pay off at batch 1: ``small``, 10 steps,
+        one core, bf16 + freezing + max-autotune ~5.7 ms per step vs ~13 ms eager fp32
+        (``benchmarks/bench_latency.py --inference``).
 
         It is a snapshot: its parameters do not require grad, later changes to this policy
         (training, AdaOL) do not reach it, and changing its own weights after compiling raises in

@@ -411,6 +411,7 @@ def evaluate_policy(policy, env_factory: EnvFactory, seeds: Iterable[int], *, n_
         raise TypeError(f"policy must be an AdaWorldPolicy or a callable actor, got {type(policy).__name__}")
     awp = _is_awp(policy)
     start = time.perf_counter()
+    threads = torch.get_num_threads()
     with _eval_mode(policy):
         actor = _actor(policy, n_action_steps, num_steps)
         env = _make_env(env_factory, seeds, int(max_steps), num_envs, parallel)
@@ -420,6 +421,11 @@ def evaluate_policy(policy, env_factory: EnvFactory, seeds: Iterable[int], *, n_
         finally:
             if not env.is_closed:
                 env.close()
+            # torchrl's batched-env close() raises this process's torch threads to its import-time
+            # count (+ workers), also for a SerialEnv that never lowered them: on a 2-core machine
+            # every later cell then ran 2 OpenMP threads (a spinning worker beside each process)
+            if torch.get_num_threads() != threads:
+                torch.set_num_threads(threads)
     meta = {"n_action_steps": n_action_steps, "max_steps": int(max_steps), "num_envs": int(num_envs)}
     if awp:
         meta["num_steps"] = int(num_steps or policy.num_steps)

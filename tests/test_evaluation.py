@@ -81,6 +81,21 @@ def test_episodes_equal_fresh_seeded_envs_for_any_num_envs():
             assert got[s][2] == expected[s][2]
 
 
+def test_evaluation_leaves_the_thread_count_as_it_found_it(monkeypatch):
+    """torchrl's batched-env close() raises torch's threads to its import-time count (+ workers); an
+    evaluation on one thread must stay on one (a second OpenMP thread halves a 2-core machine's runs)."""
+    import torchrl
+
+    monkeypatch.setattr(torchrl, "_THREAD_POOL_INIT", 4)  # as if torchrl was imported on a 4-core machine
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        evaluate_policy(_TowardsCentre(), _state_env, [0, 1], n_action_steps=None, max_steps=3, num_envs=2)
+        assert torch.get_num_threads() == 1
+    finally:
+        torch.set_num_threads(before)
+
+
 def test_eval_seeds_rejects_demo_seeds_and_repeats():
     from awp_rl.envs.pusht_expert import DEMO_SEED_OFFSET as EXPERT_OFFSET
 

@@ -44,7 +44,8 @@ model:
   with_world_model: true
   with_force: true         # the force predictor stream; false = the "without force predictor" row
   known_attends_known: false
-  x0_prediction: []       # streams predicting the clean sample, e.g. [world_model] (AdaWorldPolicy docs)
+  x0_prediction: [world_model]   # streams predicting the clean sample (AdaWorldPolicy docs): with v-prediction the
+                                 # pixel-patch world model's imagination stays noise; [] = the results before 2026-12-15
 
 loss:
   p_action: 0.9

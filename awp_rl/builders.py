@@ -55,7 +55,8 @@ __all__ = [
     "TASKS", "as_config", "task_dims", "make_env", "make_env_factory", "make_expert", "make_dataset",
     "make_normalizers", "make_sampler", "make_tokenizer", "make_policy", "make_loss", "make_optimizer",
     "make_scheduler", "ConstantThenLinear", "make_trainer", "make_trained_tokenizer", "make_domains", "eval_seeds",
-    "make_diffusion_baseline", "make_methods", "run_evaluation", "write_report", "output_dir", "run_recipe",
+    "make_diffusion_baseline", "make_methods", "run_evaluation", "write_report", "eval_partial_path", "output_dir",
+    "run_recipe",
 ]
 
 TASKS = ("pusht", "contact")
@@ -690,6 +691,16 @@ def state_digest(module: torch.nn.Module) -> str:
     return f"{state_crc32(module.state_dict()):08x}"
 
 
+def eval_partial_path(cfg: Any) -> Path:
+    """``<output_dir>/eval_partial_<name>.json``: the finished cells of this run's evaluation.
+
+    One file per run name, so that runs evaluating one ``output_dir``'s checkpoint under other
+    names (the recipes' ``name=main_ol output_dir=... resume=true`` runs) neither delete nor
+    overwrite each other's cells.
+    """
+    return output_dir(cfg) / f"eval_partial_{_get(as_config(cfg), 'name', 'run')}.json"
+
+
 def output_dir(cfg: Any) -> Path:
     """``cfg.output_dir`` (default ``outputs``), created."""
     path = Path(_get(as_config(cfg), "output_dir", "outputs"))
@@ -761,7 +772,7 @@ def run_recipe(cfg: Any) -> dict[str, Any]:
         methods = make_methods(cfg, trainer.eval_policy.cpu(), storage)
         # every finished cell goes to the partial file; resume=true reuses those of an interrupted
         # evaluation of the same weights with the same evaluation settings
-        partial_path = output_dir(cfg) / "eval_partial.json"
+        partial_path = eval_partial_path(cfg)
         if not _get(cfg, "resume", False):
             partial_path.unlink(missing_ok=True)
         fingerprint = {"weights": state_digest(trainer.eval_policy), "seed": _get(cfg, "seed", 0),

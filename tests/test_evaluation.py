@@ -261,3 +261,14 @@ def test_run_evaluation_resumes_from_the_partial_file(tmp_path):
     with torch.no_grad():
         next(policy.parameters()).view(-1)[0] += 1e-3
     assert state_digest(policy) != digest
+
+
+def test_runs_sharing_an_output_dir_keep_their_own_partial_file(tmp_path):
+    """The recipes' `name=main_ol output_dir=<main's> resume=true` runs evaluate another run's
+    checkpoint: its partial cells must not land in (and be deleted with) the other run's file."""
+    from awp_rl.builders import eval_partial_path
+
+    main = eval_partial_path({"name": "main", "output_dir": str(tmp_path)})
+    ol = eval_partial_path({"name": "main_ol", "output_dir": str(tmp_path)})
+    assert main.parent == ol.parent == tmp_path and main != ol
+    assert ol.name == "eval_partial_main_ol.json"

@@ -46,7 +46,7 @@ def test_main_end_to_end_and_resume(recipe, tmp_path):
     assert all(row["info"]["summary"]["adapt"]["updates"] > 0 for row in adaol)  # it adapted online
     assert (tmp_path / "results" / "smoke.md").read_text().startswith("#")
     assert _checkpoint_step(tmp_path) == 3
-    assert not (tmp_path / "out" / "eval_partial.json").exists()  # the report holds every cell
+    assert not list((tmp_path / "out").glob("eval_partial*"))  # the report holds every cell
     grid = (tmp_path / "results" / "smoke_imagination.png").read_bytes()  # real vs imagined frames
     assert grid.startswith(b"\x89PNG")
     assert (tmp_path / "out" / "logs" / "train" / "scalars" / "train" / "loss.csv").is_file()

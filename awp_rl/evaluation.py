@@ -296,7 +296,7 @@ def _eval_mode(policy):
             policy.train()
 
 
-def _actor(policy, n_action_steps: int | None, num_steps: int | None):
+def _actor(policy, n_action_steps: int | None, num_steps: int | None, sample_seed: int = 0):
     if not _is_awp(policy):
         if num_steps is not None:
             raise ValueError(f"num_steps={num_steps} applies to an AdaWorldPolicy, got {type(policy).__name__}")
@@ -305,7 +305,9 @@ def _actor(policy, n_action_steps: int | None, num_steps: int | None):
         raise ValueError("n_action_steps is required for an AdaWorldPolicy")
     from awp_rl.collectors.actor import make_chunk_actor
 
-    return make_chunk_actor(policy, int(n_action_steps), num_steps=num_steps)
+    param = next(iter(policy.parameters()), None)
+    generator = torch.Generator(device=param.device if param is not None else "cpu").manual_seed(int(sample_seed))
+    return make_chunk_actor(policy, int(n_action_steps), num_steps=num_steps, generator=generator)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -379,7 +381,8 @@ def _bar(total: int, progress: bool, desc: str):
 def evaluate_policy(policy, env_factory: EnvFactory, seeds: Iterable[int], *, n_action_steps: int | None,
                     max_steps: int, num_envs: int = 1, num_steps: int | None = None, parallel: bool = False,
                     success_key: NestedKey = "is_success", score_key: NestedKey | None = None,
-                    demo_seeds: Iterable[int] | None = None, progress: bool = False, **info) -> EvalResult:
+                    demo_seeds: Iterable[int] | None = None, progress: bool = False, sample_seed: int = 0,
+                    **info) -> EvalResult:
     """Run one episode per seed and score them.
 
     Args:
@@ -402,6 +405,9 @@ def evaluate_policy(policy, env_factory: EnvFactory, seeds: Iterable[int], *, n_
         score_key: entry whose per-episode maximum is the score (default: the reward).
         demo_seeds: demonstration seeds to check the evaluation seeds against.
         progress: show a tqdm bar over episodes.
+        sample_seed: seed of an AdaWorldPolicy's sampling noise, drawn from its own generator: the
+            same policy on the same seeds scores the same whatever the process ran before (a
+            baseline trained first, other cells), and rows of one run share their noise.
         **info: stored in :attr:`EvalResult.info`.
     """
     seeds = check_eval_seeds(seeds, demo_seeds)
@@ -413,7 +419,7 @@ def evaluate_policy(policy, env_factory: EnvFactory, seeds: Iterable[int], *, n_
     start = time.perf_counter()
     threads = torch.get_num_threads()
     with _eval_mode(policy):
-        actor = _actor(policy, n_action_steps, num_steps)
+        actor = _actor(policy, n_action_steps, num_steps, sample_seed)
         env = _make_env(env_factory, seeds, int(max_steps), num_envs, parallel)
         try:
             episodes = _run_episodes(env, actor, seeds, success_key=success_key, score_key=score_key,

@@ -272,3 +272,30 @@ def test_runs_sharing_an_output_dir_keep_their_own_partial_file(tmp_path):
     ol = eval_partial_path({"name": "main_ol", "output_dir": str(tmp_path)})
     assert main.parent == ol.parent == tmp_path and main != ol
     assert ol.name == "eval_partial_main_ol.json"
+
+
+def test_awp_sampling_noise_does_not_depend_on_what_ran_before(monkeypatch):
+    """The same policy on the same seeds draws the same sampling noise whatever consumed the global
+    RNG in between (a baseline trained first, other cells), and another sample_seed draws other noise."""
+    from awp_rl.modules import sampler
+
+    drawn = []
+    noise = sampler.noise_targets
+
+    def recording(flow, generator=None):
+        out = noise(flow, generator)
+        drawn[-1].append(torch.cat([x.flatten() for x, _ in out.values()]))
+        return out
+
+    monkeypatch.setattr(sampler, "noise_targets", recording)
+    policy = _tiny_policy()
+
+    def run(**kwargs):
+        drawn.append([])
+        evaluate_policy(policy, _pixel_env, [0, 1], n_action_steps=4, max_steps=6, num_steps=2, num_envs=2, **kwargs)
+        return torch.cat(drawn[-1])
+
+    first = run()
+    torch.rand(1000)  # e.g. a baseline trained in between
+    assert torch.equal(run(), first)
+    assert not torch.equal(run(sample_seed=1), first)

@@ -602,7 +602,9 @@ def run_evaluation(cfg: Any, methods: Mapping[str, Any], *, progress: bool = Tru
     baseline when ``eval.random_baseline``): a list of :class:`~awp_rl.evaluation.SuiteRow`.
 
     The score is the per-episode maximum of the reward (PushT) or of ``eval.score_key`` (the
-    contact task: ``coverage``, the erased fraction).
+    contact task: ``coverage``, the erased fraction). ``eval.sample_seed`` seeds the policies' sampling
+    noise (AWP rows; the AdaOL trial ``i`` uses ``sample_seed + i``): another value re-evaluates the
+    same weights with another noise draw.
 
     With ``partial_path`` (a JSON file), every finished cell is written there at once (atomically), and the
     cells of an earlier, interrupted evaluation found there are reused instead of re-run — but only
@@ -637,6 +639,7 @@ def run_evaluation(cfg: Any, methods: Mapping[str, Any], *, progress: bool = Tru
         num_envs=int(_get(cfg, "eval.num_envs", 1)), include_random=bool(_get(cfg, "eval.random_baseline", True)),
         progress=progress, demo_seeds=range(demo_first, demo_first + int(_get(cfg, "data.n_episodes", 40))),
         score_key=_get(cfg, "eval.score_key", None), on_row=on_row, completed=completed,
+        sample_seed=int(_get(cfg, "eval.sample_seed", 0)),
     )
 
 

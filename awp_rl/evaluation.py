@@ -510,6 +510,7 @@ def random_method(name: str = "random", seed: int = 0) -> Method:
     def evaluate(env_factory, seeds, *, max_steps, num_envs=1, **kwargs):
         kwargs.pop("n_action_steps", None)
         kwargs.pop("num_steps", None)
+        kwargs.pop("sample_seed", None)  # the random actor has its own seed
         return evaluate_random(env_factory, seeds, max_steps, num_envs=num_envs, seed=seed, **kwargs)
 
     return Method(name, evaluate=evaluate)
@@ -551,16 +552,19 @@ def adaol_method(policy, name: str = "AWP(ol)", *, adapt_trials: int | None = No
         raise TypeError(f"adaol_method needs an AdaWorldPolicy, got {type(policy).__name__}")
 
     def evaluate(env_factory, seeds, *, n_action_steps, max_steps, num_steps=None, success_key="is_success",
-                 score_key=None, method=name, domain=None, demo_seeds=None, **_ignored):
+                 score_key=None, method=name, domain=None, demo_seeds=None, sample_seed=None, **_ignored):
         from awp_rl.collectors.protocol import run_adaol_protocol
 
         seeds = check_eval_seeds(seeds, demo_seeds)
+        kwargs = dict(protocol_kwargs)
+        if sample_seed is not None:  # the suite's sampling seed, unless actor_seed was given to adaol_method
+            kwargs.setdefault("actor_seed", int(sample_seed))
         n_adapt = len(seeds) // 2 if adapt_trials is None else int(adapt_trials)
         target = copy.deepcopy(policy) if copy_policy else policy
         start = time.perf_counter()
         out = run_adaol_protocol(target, env_factory, trials=len(seeds), adapt_trials=n_adapt, seeds=seeds,
                                  n_action_steps=int(n_action_steps), max_steps=int(max_steps), num_steps=num_steps,
-                                 success_key=success_key, score_key=score_key, domain=domain, **protocol_kwargs)
+                                 success_key=success_key, score_key=score_key, domain=domain, **kwargs)
         return protocol_to_eval_result(out, time.perf_counter() - start, method=method, domain=domain,
                                        n_action_steps=int(n_action_steps), max_steps=int(max_steps),
                                        num_steps=int(num_steps or policy.num_steps), adapt_trials=n_adapt)

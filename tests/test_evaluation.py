@@ -1,6 +1,7 @@
 """Evaluation harness: scores, seeds, batched envs, suites."""
 import importlib.util
 import json
+from types import SimpleNamespace
 
 import pytest
 import torch
@@ -299,3 +300,45 @@ def test_awp_sampling_noise_does_not_depend_on_what_ran_before(monkeypatch):
     torch.rand(1000)  # e.g. a baseline trained in between
     assert torch.equal(run(), first)
     assert not torch.equal(run(sample_seed=1), first)
+
+
+def test_eval_sample_seed_reaches_every_sampling_row(monkeypatch):
+    """`eval.sample_seed` re-evaluates the same weights with another noise draw: it reaches the
+    policies' evaluation and the AdaOL protocol's actor seed (unless adaol_method was given one),
+    and the random row (its own seed) ignores it."""
+    from awp_rl.builders import run_evaluation
+    from awp_rl.collectors import protocol
+    from awp_rl.evaluation import adaol_method
+
+    seen, actor_seeds = [], []
+
+    def custom(factory, seeds, **kwargs):
+        seen.append(kwargs["sample_seed"])
+        return EvalResult.from_episodes([EpisodeRecord(s, 0.5, False, 1) for s in seeds], 0.0)
+
+    class _Out:
+        info, records = {}, []
+
+        def __init__(self, seeds):
+            self.trials = [SimpleNamespace(seed=s, score=0.5, success=False, steps=1, total_reward=0.5,
+                                           wall_time_s=0.0) for s in seeds]
+
+        def summary(self):
+            return {}
+
+    def fake_protocol(policy, factory, **kwargs):
+        actor_seeds.append(kwargs["actor_seed"])
+        return _Out(kwargs["seeds"])
+
+    monkeypatch.setattr(protocol, "run_adaol_protocol", fake_protocol)
+    policy = _tiny_policy()
+    methods = {"m": Method("m", evaluate=custom), "AWP(ol)": adaol_method(policy, copy_policy=False),
+               "AWP(ol) fixed": adaol_method(policy, "AWP(ol) fixed", copy_policy=False, actor_seed=5)}
+    cfg = {"env": {"name": "pusht"}, "eval": {"domains": ["original"], "n_episodes": 2, "max_steps": 2,
+                                              "random_baseline": True, "sample_seed": 7}}
+    rows = run_evaluation(cfg, methods, progress=False)
+    assert seen == [7] and actor_seeds == [7, 5]
+    assert [r.method for r in rows] == ["m", "AWP(ol)", "AWP(ol) fixed", "random"]
+    cfg["eval"].pop("sample_seed")  # default 0: the seed every committed table was evaluated with
+    run_evaluation(cfg, {"m": Method("m", evaluate=custom)}, progress=False)
+    assert seen == [7, 0]

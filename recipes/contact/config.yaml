@@ -78,6 +78,7 @@ eval:
   num_envs: 5
   num_steps: null
   random_baseline: true
+  sample_seed: 0            # seed of the policies' sampling noise (AdaOL trial i: sample_seed + i); another value = another draw
   score_key: coverage       # score = per-episode max of the erased fraction (the reward is its increase)
   ablation_steps: []
   adaol:                   # the AWP(ol) row: paper protocol (first half of the seeds adapt, the rest frozen)

@@ -77,6 +77,7 @@ eval:
   num_envs: 10             # envs stepped together (one batched policy call)
   num_steps: null          # sampler steps at evaluation (null: model.num_steps)
   random_baseline: true
+  sample_seed: 0            # seed of the policies' sampling noise (AdaOL trial i: sample_seed + i); another value = another draw
   score_key: null          # null: the reward (PushT score = mean of per-episode max reward)
   ablation_steps: []       # extra rows with these sampler steps, e.g. [2, 5, 20]
   adaol:                   # the AWP(ol) row: paper protocol (first half of the seeds adapt, the rest frozen)

@@ -57,3 +57,37 @@ def test_main_end_to_end_and_resume(recipe, tmp_path):
     assert _checkpoint_step(tmp_path) == 4
     rows = (tmp_path / "out" / "logs" / "train" / "scalars" / "train" / "loss.csv").read_text().split()
     assert [int(r.split(",")[0]) for r in rows] == [1, 2, 3, 4]
+
+
+def test_table_merges_ablation_rows_and_split_evaluations(tmp_path):
+    """table.py: an ablation run's AWP row under its label, the cells of an evaluation split over
+    processes under the main run's label; other seeds, a doubled cell or a missing row are errors."""
+    import importlib.util
+
+    from awp_rl.evaluation import EpisodeRecord, EvalResult, SuiteRow
+    from awp_rl.results import write_results
+
+    spec = importlib.util.spec_from_file_location("pusht_table", ROOT / "recipes" / "pusht" / "table.py")
+    table = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(table)
+
+    def row(method, domain, score, seeds=(0, 1)):
+        return SuiteRow(method, domain, EvalResult.from_episodes([EpisodeRecord(s, score, False, 1) for s in seeds], 0.0))
+
+    write_results([row("AWP", "original", 0.5), row("AWP(ol)", "original", 0.6)], tmp_path, name="main")
+    write_results([row("AWP", "light", 0.4), row("AWP(ol)", "light", 0.3)], tmp_path, name="split")
+    write_results([row("AWP", "original", 0.2)], tmp_path, name="abl")
+    write_results([row("AWP", "original", 0.2, seeds=(0, 2))], tmp_path, name="other_seeds")
+
+    rows, meta = table.merge(tmp_path, "main", [("split", "AWP", "AWP"), ("split", "AWP(ol)", "AWP(ol)"),
+                                                ("abl", "AWP", "w/o world model")])
+    cells = {(r.method, r.domain): r.result.score for r in rows}
+    assert cells == {("AWP", "original"): 0.5, ("AWP(ol)", "original"): 0.6, ("AWP", "light"): 0.4,
+                     ("AWP(ol)", "light"): 0.3, ("w/o world model", "original"): 0.2}
+    assert meta["runs"]["abl:AWP"] == "w/o world model"
+    with pytest.raises(ValueError, match="other seeds"):
+        table.merge(tmp_path, "main", [("other_seeds", "AWP", "x")])
+    with pytest.raises(ValueError, match="already has"):
+        table.merge(tmp_path, "main", [("abl", "AWP", "AWP")])
+    with pytest.raises(ValueError, match="no 'random' row"):
+        table.merge(tmp_path, "main", [("abl", "random", "random")])

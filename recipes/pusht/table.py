@@ -6,7 +6,9 @@ the ``AWP`` row of each ablation run under its own label.
 
 reads ``results/pusht/<run>.json`` (written by ``main.py name=<run> ...``) and writes
 ``results/pusht/small_table.md|json``. ``run:method=label`` takes another row than ``AWP`` (e.g.
-``main:random=random``). Every run must have used the same evaluation seeds.
+``main:random=random``); with the same label as a row of the main run it adds that row's cells in
+other domains (an evaluation split over processes, e.g. ``small_ls:AWP(ol)=AWP(ol)``). Every run
+must have used the same evaluation seeds, and no cell may come twice.
 """
 from __future__ import annotations
 
@@ -19,16 +21,24 @@ from awp_rl.results import CONTACT_SCORE_TEXT, load_results, results_table, writ
 
 def merge(results_dir: Path, main: str, ablations: list[tuple[str, str, str]]) -> tuple[list[SuiteRow], dict]:
     rows, meta = load_results(results_dir / f"{main}.json")
-    seeds = {(r.domain, tuple(e.seed for e in r.result.episodes)) for r in rows}
+    seeds = {tuple(sorted(e.seed for e in r.result.episodes)) for r in rows}
+    cells = {(r.method, r.domain) for r in rows}
     meta = {"runs": {main: "main"}, "main_meta": meta}
     for run, method, label in ablations:
         extra, _ = load_results(results_dir / f"{run}.json")
+        found = False
         for r in extra:
             if r.method != method:
                 continue
-            if (r.domain, tuple(e.seed for e in r.result.episodes)) not in seeds:
+            found = True
+            if tuple(sorted(e.seed for e in r.result.episodes)) not in seeds:
                 raise ValueError(f"run {run!r} ({r.domain}) was evaluated on other seeds than {main!r}")
+            if (label, r.domain) in cells:
+                raise ValueError(f"run {run!r}: the table already has a {label!r} cell for {r.domain!r}")
+            cells.add((label, r.domain))
             rows.append(SuiteRow(label, r.domain, r.result))
+        if not found:
+            raise ValueError(f"run {run!r} has no {method!r} row (it has: {sorted({r.method for r in extra})})")
         meta["runs"][f"{run}:{method}"] = label
     return rows, meta
 

@@ -7,7 +7,7 @@ the ``AWP`` row of each ablation run under its own label.
 reads ``results/pusht/<run>.json`` (written by ``main.py name=<run> ...``) and writes
 ``results/pusht/small_table.md|json``. ``run:method=label`` takes another row than ``AWP`` (e.g.
 ``main:random=random``); with the same label as a row of the main run it adds that row's cells in
-other domains (an evaluation split over processes, e.g. ``small_ls:AWP(ol)=AWP(ol)``). Every run
+other domains (an evaluation split over processes, e.g. ``small_lc:AWP(ol)=AWP(ol)``). Every run
 must have used the same evaluation seeds, and no cell may come twice.
 """
 from __future__ import annotations

@@ -26,19 +26,16 @@ def merge(results_dir: Path, main: str, ablations: list[tuple[str, str, str]]) -
     meta = {"runs": {main: "main"}, "main_meta": meta}
     for run, method, label in ablations:
         extra, _ = load_results(results_dir / f"{run}.json")
-        found = False
-        for r in extra:
-            if r.method != method:
-                continue
-            found = True
+        picked = [r for r in extra if r.method == method]
+        if not picked:
+            raise ValueError(f"run {run!r} has no {method!r} row (it has: {sorted({r.method for r in extra})})")
+        for r in picked:
             if tuple(sorted(e.seed for e in r.result.episodes)) not in seeds:
                 raise ValueError(f"run {run!r} ({r.domain}) was evaluated on other seeds than {main!r}")
             if (label, r.domain) in cells:
                 raise ValueError(f"run {run!r}: the table already has a {label!r} cell for {r.domain!r}")
             cells.add((label, r.domain))
             rows.append(SuiteRow(label, r.domain, r.result))
-        if not found:
-            raise ValueError(f"run {run!r} has no {method!r} row (it has: {sorted({r.method for r in extra})})")
         meta["runs"][f"{run}:{method}"] = label
     return rows, meta
 

@@ -65,6 +65,45 @@ class TestSpecs:
             make_pusht_env(shift="fog")
 
 
+class TestBlockAngle:
+    def test_cos_sin_codes_the_same_angle_without_turns(self):
+        """One physical pose, one code: the radians variant reads the unwrapped body angle (a turn
+        adds 2π), cos_sin reads the same angle's cosine and sine."""
+        envs = {code: make_pusht_env(obs_keys=("state", "block_pose"), block_angle=code, seed=3)
+                for code in ("radians", "cos_sin")}
+        actions = _actions(25, seed=1)
+        runs = {code: _run(env, actions) for code, env in envs.items()}
+        (first_r, steps_r), (first_c, steps_c) = runs["radians"], runs["cos_sin"]
+        for td_r, td_c in zip([first_r, *steps_r], [first_c, *steps_c]):
+            pose_r, pose_c = td_r["block_pose"], td_c["block_pose"]
+            assert pose_r.shape == (3,) and pose_c.shape == (4,)
+            torch.testing.assert_close(pose_c[:2], pose_r[:2])
+            torch.testing.assert_close(pose_c[2:], torch.stack([pose_r[2].cos(), pose_r[2].sin()]))
+        # the same pose one turn later (the body angle + 2π): a new radians value, the same code
+        turned = {}
+        for code, env in envs.items():
+            unwrap_pusht(env).block.angle += 2 * np.pi
+            turned[code] = env.base_env._observation(None, 0.0)["block_pose"]
+        assert float(turned["radians"][2] - steps_r[-1]["block_pose"][2]) == pytest.approx(2 * np.pi, abs=1e-5)
+        torch.testing.assert_close(turned["cos_sin"], steps_c[-1]["block_pose"], atol=1e-5, rtol=0)
+
+    def test_bad_block_angle(self):
+        with pytest.raises(ValueError, match="block_angle must be one of"):
+            PushTEnv(obs_keys=("state",), block_angle="degrees")
+
+    def test_recipe_state_carries_the_code(self):
+        from awp_rl.builders import make_env, task_dims
+
+        cfg = {"env": {"name": "pusht", "image_size": 16, "obs_keys": ["state"], "block_pose_in_state": True,
+                       "block_angle": "cos_sin"}}
+        assert task_dims(cfg)["state_dim"] == 6
+        state = make_env(cfg, history=2, seed=0).reset()["state"]
+        assert state.shape == (2, 6)
+        torch.testing.assert_close(state[:, 4] ** 2 + state[:, 5] ** 2, torch.ones(2))
+        cfg["env"]["block_angle"] = "radians"
+        assert task_dims(cfg)["state_dim"] == 5 and make_env(cfg, history=2, seed=0).reset()["state"].shape == (2, 5)
+
+
 class TestKeys:
     @pytest.mark.parametrize("history", [1, 3])
     def test_reset_and_step_keys(self, history):

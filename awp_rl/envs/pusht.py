@@ -4,7 +4,8 @@ What this module exposes:
 
 - :class:`PushTEnv` — an ``EnvBase`` around gym-pusht's ``PushTEnv`` (REFERENCE §5). Every reset and
   step tensordict holds the observation keys asked for (``pixels`` uint8 ``[3, H, W]``, ``state``
-  float32 ``[2]`` agent xy, ``block_pose`` float32 ``[3]`` block x, y, angle), ``coverage`` float32
+  float32 ``[2]`` agent xy, ``block_pose`` float32 ``[3]`` block x, y, angle in radians, or ``[4]`` x, y, cos, sin with
+  ``block_angle="cos_sin"``), ``coverage`` float32
   ``[1]`` = area(block ∩ goal) / area(goal) (computed at reset too), ``is_success`` bool ``[1]``
   (coverage > 0.95, the env's termination) and, with ``render_layers=True``, ``pixels_layers`` uint8
   ``[4, H, W]``: the soft coverage (×255) of background, goal region, T block and agent in each
@@ -28,6 +29,7 @@ What this module exposes:
 """
 from __future__ import annotations
 
+import math
 import os
 from collections.abc import Sequence
 
@@ -49,6 +51,7 @@ from torchrl.envs import (
 from awp_rl._extras import require
 
 __all__ = [
+    "BLOCK_ANGLES",
     "OBS_KEYS",
     "LAYER_NAMES",
     "SIM_STATE_FIELDS",
@@ -65,6 +68,7 @@ __all__ = [
 ]
 
 OBS_KEYS = ("pixels", "state", "block_pose")
+BLOCK_ANGLES = ("radians", "cos_sin")
 """Observation keys :class:`PushTEnv` can emit (``coverage`` and ``is_success`` are always there)."""
 LAYER_NAMES = ("background", "goal", "block", "agent")
 """Channels of ``pixels_layers``; what is left (255 - sum) is the walls and contact markers."""
@@ -241,6 +245,9 @@ class PushTEnv(EnvBase):
             resized).
         obs_keys: subset of :data:`OBS_KEYS`; without ``"pixels"`` nothing is rendered (fast).
         render_layers: also emit ``pixels_layers`` (needed by the texture and colour shifts).
+        block_angle: how ``block_pose`` carries the angle: ``"radians"`` (gym-pusht's body angle,
+            unwrapped: a turn adds 2π, so one pose has many values) or ``"cos_sin"`` (a continuous,
+            one-to-one code for a policy's input).
         device: device of the output tensors.
         **gym_kwargs: passed to gym-pusht's ``PushTEnv`` (``block_cog``, ``damping``).
 
@@ -254,10 +261,13 @@ class PushTEnv(EnvBase):
         image_size: int = 96,
         obs_keys: Sequence[str] = ("pixels", "state"),
         render_layers: bool = False,
+        block_angle: str = "radians",
         device: torch.device | str = "cpu",
         **gym_kwargs,
     ):
         obs_keys = tuple(obs_keys)
+        if block_angle not in BLOCK_ANGLES:
+            raise ValueError(f"block_angle must be one of {BLOCK_ANGLES}, got {block_angle!r}")
         unknown = set(obs_keys) - set(OBS_KEYS)
         if unknown or not obs_keys:
             raise ValueError(f"obs_keys must be a non-empty subset of {OBS_KEYS}, got {obs_keys}")
@@ -269,6 +279,7 @@ class PushTEnv(EnvBase):
         self.image_size = int(image_size)
         self.obs_keys = obs_keys
         self.render_layers = bool(render_layers)
+        self.block_angle = block_angle
         self._layer_renderer: LayerRenderer | None = None
         self.gym_env = _gym_pusht().PushTEnv(
             obs_type="pixels" if "pixels" in obs_keys else "state",
@@ -302,7 +313,8 @@ class PushTEnv(EnvBase):
             # the PD-driven agent can overshoot the [0, 512] targets a little: no bounds here
             obs["state"] = Unbounded((2,), dtype=torch.float32, device=self.device)
         if "block_pose" in self.obs_keys:
-            obs["block_pose"] = Unbounded((3,), dtype=torch.float32, device=self.device)
+            width = 3 if self.block_angle == "radians" else 4
+            obs["block_pose"] = Unbounded((width,), dtype=torch.float32, device=self.device)
         self.observation_spec = Composite(obs, device=self.device)
         self.action_spec = Bounded(0.0, WORKSPACE, (2,), dtype=torch.float32, device=self.device)
         self.reward_spec = Unbounded((1,), dtype=torch.float32, device=self.device)
@@ -334,7 +346,8 @@ class PushTEnv(EnvBase):
             out["state"] = torch.tensor(tuple(gym_env.agent.position), dtype=torch.float32, device=dev)
         if "block_pose" in self.obs_keys:
             block = gym_env.block
-            out["block_pose"] = torch.tensor((*block.position, block.angle), dtype=torch.float32, device=dev)
+            angle = (block.angle,) if self.block_angle == "radians" else (math.cos(block.angle), math.sin(block.angle))
+            out["block_pose"] = torch.tensor((*block.position, *angle), dtype=torch.float32, device=dev)
         return out
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
@@ -411,7 +424,8 @@ def make_pusht_env(
         device: device of the env's tensors.
         max_steps: episode length before truncation.
         shift_strength: strength in [0, 1] of every shift.
-        **kw: forwarded to gym-pusht's ``PushTEnv`` (``block_cog``, ``damping``).
+        **kw: forwarded to :class:`PushTEnv` (``block_angle``) and on to gym-pusht's ``PushTEnv``
+            (``block_cog``, ``damping``).
 
     >>> env = make_pusht_env(history=2, shift="texture", seed=0)
     >>> env.rollout(3)["next", "pixels"].shape

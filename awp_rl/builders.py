@@ -119,7 +119,8 @@ def task_dims(cfg: Any) -> dict[str, Any]:
     name = _task(cfg)
     info = dict(_TASK_INFO[name])
     if name == "pusht" and _get(cfg, "env.block_pose_in_state", False):
-        info["state_dim"] = 5  # agent xy + block x, y, angle (privileged state)
+        # agent xy + block x, y, angle (privileged state); the angle as cos, sin with env.block_angle=cos_sin
+        info["state_dim"] = 5 if _get(cfg, "env.block_angle", "radians") == "radians" else 6
     if name == "contact":
         cams = tuple(_get(cfg, "env.cameras", ("static", "wrist")))
         unknown = [c for c in cams if c not in _CONTACT_CAMERA_KEYS]
@@ -139,6 +140,9 @@ def _env_kwargs(cfg: DictConfig) -> dict[str, Any]:
                   "max_steps": int(_get(cfg, "env.max_steps", 300))}
         if _get(cfg, "env.block_pose_in_state", False):
             kwargs["block_pose_in_state"] = True
+        angle = _get(cfg, "env.block_angle", "radians")
+        if angle != "radians":  # left out at the default: datasets collected before the option still match
+            kwargs["block_angle"] = angle
         return kwargs
     return {"image_size": int(_get(cfg, "env.image_size", 64)),
             "cameras": list(_get(cfg, "env.cameras", ["static", "wrist"])),
@@ -155,7 +159,7 @@ def _build_env(task: str, history: int = 1, seed: int | None = None, shift: Any 
             obs_keys += ("block_pose",)
         kwargs["obs_keys"] = obs_keys
         env = make_pusht_env(history=history, seed=seed, shift=shift, **kwargs)
-        if block_in_state:  # privileged: state = [agent x, y, block x, y, angle]
+        if block_in_state:  # privileged: state = [agent x, y, block x, y, angle (or cos, sin)]
             from torchrl.envs import CatTensors
 
             env.append_transform(CatTensors(["state", "block_pose"], "state", del_keys=True, sort=False))
@@ -233,6 +237,11 @@ def make_dataset(cfg: Any, *, progress: bool = True):
     :data:`~awp_rl.envs.pusht_expert.DEMO_SEED_OFFSET`, disjoint from the evaluation seeds) are
     written to ``data.path`` (default ``<output_dir>/demos``); an existing dataset of the same
     request is reused, an interrupted collection resumes. ``data.in_memory`` reads it into RAM.
+
+    A dataset of another request (other episodes, env options) is replaced only in a fresh run's
+    own folder; a ``data.path`` given explicitly (demonstrations shared between runs) or a
+    ``resume=true`` run (its checkpoint was trained on them) refuses with an error naming both
+    requests instead of overwriting them.
     """
     from awp_rl.data.collect import collect_demonstrations, load_demonstrations
     from awp_rl.envs.pusht_expert import DEMO_SEED_OFFSET
@@ -243,8 +252,15 @@ def make_dataset(cfg: Any, *, progress: bool = True):
     n = int(_get(cfg, "data.n_episodes", 40))
     path = _dataset_path(cfg)
     kwargs = _env_kwargs(cfg)
-    collect_demonstrations(partial(_build_env, task, 1), make_expert(cfg), n, path, seeds=first_seed,
-                           progress=progress, env_kwargs=kwargs, max_steps=kwargs["max_steps"], overwrite=True)
+    shared = _get(cfg, "data.path", None) is not None and path != Path(_get(cfg, "output_dir", "outputs")) / "demos"
+    keep = shared or bool(_get(cfg, "resume", False))
+    try:
+        collect_demonstrations(partial(_build_env, task, 1), make_expert(cfg), n, path, seeds=first_seed,
+                               progress=progress, env_kwargs=kwargs, max_steps=kwargs["max_steps"], overwrite=not keep)
+    except FileExistsError as err:
+        why = "data.path is given explicitly" if shared else "resume=true"
+        raise FileExistsError(f"{err}; not replaced because {why}: run with the config those demonstrations were "
+                              f"collected with (e.g. the env options above) or point data.path elsewhere") from None
     return load_demonstrations(path, in_memory=bool(_get(cfg, "data.in_memory", True)))
 
 

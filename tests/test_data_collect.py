@@ -193,3 +193,32 @@ def test_a_second_live_collection_into_the_same_path_is_refused(tmp_path):
     lock.write_text(str(dead.pid))
     storage = collect_demonstrations(CountingPixelEnv, expert, 2, path, seeds=0, progress=False)
     assert len(storage) == 3 + 4 and not lock.exists()
+
+
+def test_recipe_dataset_of_another_request_is_kept_when_shared_or_resumed(tmp_path):
+    """The recipes replace a dataset of another request only in a fresh run's own folder: demos
+    shared through an explicit data.path, or those a resumed checkpoint was trained on, stay."""
+    from awp_rl.builders import make_dataset
+
+    def cfg(**over):
+        base = {"output_dir": str(tmp_path / "run"), "data": {"n_episodes": 1}, "model": {"horizons": {"history": 1}},
+                "env": {"name": "pusht", "image_size": 16, "max_steps": 3, "block_pose_in_state": True}}
+        for key, value in over.items():
+            section, _, field = key.partition(".")
+            if field:
+                base.setdefault(section, {})[field] = value
+            else:
+                base[section] = value
+        return base
+
+    demos = tmp_path / "run" / "demos"
+    make_dataset(cfg(), progress=False)
+    collected = read_metadata(demos)
+    with pytest.raises(FileExistsError, match="resume=true"):
+        make_dataset(cfg(**{"env.block_angle": "cos_sin", "resume": True}), progress=False)
+    with pytest.raises(FileExistsError, match="data.path is given explicitly"):
+        make_dataset(cfg(**{"env.block_angle": "cos_sin", "output_dir": str(tmp_path / "other"),
+                            "data.path": str(demos)}), progress=False)
+    assert read_metadata(demos) == collected
+    storage = make_dataset(cfg(**{"env.block_angle": "cos_sin"}), progress=False)  # a fresh run: its own folder
+    assert read_metadata(demos)["env_kwargs"]["block_angle"] == "cos_sin" and storage[0]["state"].shape[-1] == 6

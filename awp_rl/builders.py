@@ -257,10 +257,19 @@ def make_dataset(cfg: Any, *, progress: bool = True):
     try:
         collect_demonstrations(partial(_build_env, task, 1), make_expert(cfg), n, path, seeds=first_seed,
                                progress=progress, env_kwargs=kwargs, max_steps=kwargs["max_steps"], overwrite=not keep)
-    except FileExistsError as err:
+    except FileExistsError:
+        from awp_rl.data.storage import read_metadata
+
+        meta = read_metadata(path)
+        there = {"n_episodes": meta.get("n_episodes"), "first seed": (meta.get("seeds") or [None])[0],
+                 "max_steps": meta.get("max_steps"), **{f"env {k}": v for k, v in meta.get("env_kwargs", {}).items()}}
+        here = {"n_episodes": n, "first seed": first_seed, "max_steps": kwargs["max_steps"],
+                **{f"env {k}": v for k, v in kwargs.items()}}
+        diff = "; ".join(f"{k}: {there.get(k)!r} there, {here.get(k)!r} here"
+                         for k in dict.fromkeys([*there, *here]) if there.get(k) != here.get(k))
         why = "data.path is given explicitly" if shared else "resume=true"
-        raise FileExistsError(f"{err}; not replaced because {why}: run with the config those demonstrations were "
-                              f"collected with (e.g. the env options above) or point data.path elsewhere") from None
+        raise FileExistsError(f"{path} holds demonstrations of another request ({diff}); not replaced because {why}: "
+                              f"run with the config they were collected with, or point data.path elsewhere") from None
     return load_demonstrations(path, in_memory=bool(_get(cfg, "data.in_memory", True)))
 
 

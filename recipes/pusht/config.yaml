@@ -19,6 +19,7 @@ env:
   max_steps: 300           # PushT episode limit (demos and evaluation)
   obs_keys: [pixels, state]   # state = agent xy (paper-faithful); pixels carry the block
   block_pose_in_state: true   # PRIVILEGED: state = [agent xy, block x, y, angle]; false = pixel-only (paper)
+  block_angle: cos_sin        # the angle in that state: cos_sin | radians (gym-pusht's unwrapped angle: the runs before 2026-12-15 d)
 
 data:
   n_episodes: 80           # expert demonstrations (seeds first_seed, first_seed + 1, ...)
@@ -88,9 +89,9 @@ eval:
 baselines:
   diffusion_actor:         # torchrl DiffusionActor (DDPM MLP) on low-dim state: the external reference row
     enabled: false
-    steps: 2000
-    lr: 3.0e-4
-    batch_size: 64
+    steps: 5000            # main job's checkpoint, cos/sin state: 0.168 vs 0.143 with 2000 steps, batch 64, lr 3e-4
+    lr: 1.0e-3             #   (the committed DiffusionActor rows before 2026-12-15 d used those)
+    batch_size: 256
     num_steps: 100         # DDPM steps
     hidden: 256
     depth: 3

@@ -91,3 +91,24 @@ def test_table_merges_ablation_rows_and_split_evaluations(tmp_path):
         table.merge(tmp_path, "main", [("abl", "AWP", "AWP")])
     with pytest.raises(ValueError, match="no 'random' row"):
         table.merge(tmp_path, "main", [("abl", "random", "random")])
+
+
+def test_state_probe_smoke(tmp_path):
+    """state_probe.py trains its flow MLP on a recipe's demos and prints a score; a radians probe of
+    demos holding cos, sin is refused by name."""
+    from awp_rl.builders import make_dataset
+
+    env = {"name": "pusht", "image_size": 16, "max_steps": 6, "obs_keys": ["state"], "block_pose_in_state": True}
+    for angle in ("radians", "cos_sin"):
+        make_dataset({"output_dir": str(tmp_path / angle), "data": {"n_episodes": 2}, "env": {**env, "block_angle": angle},
+                      "model": {"horizons": {"history": 1}}}, progress=False)
+    script = str(ROOT / "recipes" / "pusht" / "state_probe.py")
+    quick = ["--steps", "3", "--batch", "4", "--seeds", "2", "--max-steps", "5", "--horizon", "4", "--n-action", "2"]
+    for angle in ("radians", "cos_sin"):
+        proc = subprocess.run([sys.executable, script, str(tmp_path / "radians" / "demos"), "--angle", angle, *quick],
+                              capture_output=True, text=True, timeout=120, env=dict(os.environ, PYTHONPATH=str(ROOT)))
+        assert proc.returncode == 0, proc.stderr[-2000:]
+        assert f"angle {angle}: 12 windows, 12 samples" in proc.stdout and "on 2 seeds" in proc.stdout, proc.stdout
+    proc = subprocess.run([sys.executable, script, str(tmp_path / "cos_sin" / "demos"), "--angle", "radians", *quick],
+                          capture_output=True, text=True, timeout=120, env=dict(os.environ, PYTHONPATH=str(ROOT)))
+    assert proc.returncode != 0 and "env.block_angle=radians" in proc.stderr

@@ -240,10 +240,10 @@ def make_dataset(cfg: Any, *, progress: bool = True):
 
     A dataset of another request (other episodes, env options) is replaced only in a fresh run's
     own folder; a ``data.path`` given explicitly (demonstrations shared between runs) or a
-    ``resume=true`` run (its checkpoint was trained on them) refuses with an error naming both
-    requests instead of overwriting them.
+    ``resume=true`` run (its checkpoint was trained on them) refuses with an error naming what
+    differs instead of overwriting them.
     """
-    from awp_rl.data.collect import collect_demonstrations, load_demonstrations
+    from awp_rl.data.collect import DatasetRequestError, collect_demonstrations, load_demonstrations
     from awp_rl.envs.pusht_expert import DEMO_SEED_OFFSET
 
     cfg = as_config(cfg)
@@ -257,19 +257,10 @@ def make_dataset(cfg: Any, *, progress: bool = True):
     try:
         collect_demonstrations(partial(_build_env, task, 1), make_expert(cfg), n, path, seeds=first_seed,
                                progress=progress, env_kwargs=kwargs, max_steps=kwargs["max_steps"], overwrite=not keep)
-    except FileExistsError:
-        from awp_rl.data.storage import read_metadata
-
-        meta = read_metadata(path)
-        there = {"n_episodes": meta.get("n_episodes"), "first seed": (meta.get("seeds") or [None])[0],
-                 "max_steps": meta.get("max_steps"), **{f"env {k}": v for k, v in meta.get("env_kwargs", {}).items()}}
-        here = {"n_episodes": n, "first seed": first_seed, "max_steps": kwargs["max_steps"],
-                **{f"env {k}": v for k, v in kwargs.items()}}
-        diff = "; ".join(f"{k}: {there.get(k)!r} there, {here.get(k)!r} here"
-                         for k in dict.fromkeys([*there, *here]) if there.get(k) != here.get(k))
+    except DatasetRequestError as err:
         why = "data.path is given explicitly" if shared else "resume=true"
-        raise FileExistsError(f"{path} holds demonstrations of another request ({diff}); not replaced because {why}: "
-                              f"run with the config they were collected with, or point data.path elsewhere") from None
+        raise DatasetRequestError(path, err.differences, f"not replaced because {why}: run with the config they were "
+                                                         "collected with, or point data.path elsewhere") from None
     return load_demonstrations(path, in_memory=bool(_get(cfg, "data.in_memory", True)))
 
 

@@ -24,10 +24,36 @@ from tqdm.auto import tqdm
 
 from awp_rl.data.storage import read_metadata, read_steps, write_steps
 
-__all__ = ["collect_demonstrations", "load_demonstrations"]
+__all__ = ["DatasetRequestError", "collect_demonstrations", "load_demonstrations"]
 
 _REQUEST = "request.json"
 _EPISODES = "episodes"
+
+
+class DatasetRequestError(FileExistsError):
+    """``path`` holds a dataset of another request; ``differences`` names what differs, e.g.
+    ``"env_kwargs.block_angle: None there, 'cos_sin' here"``."""
+
+    def __init__(self, path: Path, differences: str, hint: str = "pass overwrite=True to replace it"):
+        self.path, self.differences = path, differences
+        super().__init__(f"{path} holds a dataset of another request ({differences}); {hint}")
+
+
+def _differences(there: Mapping[str, Any], here: Mapping[str, Any]) -> str:
+    """The fields of two requests that differ (``env_kwargs`` field by field, seed lists as ranges)."""
+    def flat(request):
+        out = {k: v for k, v in request.items() if k != "env_kwargs"}
+        out.update({f"env_kwargs.{k}": v for k, v in (request.get("env_kwargs") or {}).items()})
+        return out
+
+    def show(value):
+        if isinstance(value, list) and len(value) > 4:
+            return f"[{value[0]}, ..., {value[-1]}] ({len(value)})"
+        return repr(value)
+
+    a, b = flat(there), flat(here)
+    return "; ".join(f"{k}: {show(a.get(k))} there, {show(b.get(k))} here"
+                     for k in dict.fromkeys([*a, *b]) if a.get(k) != b.get(k))
 
 
 def collect_demonstrations(
@@ -92,10 +118,7 @@ def collect_demonstrations(
         if resume and same:
             return read_steps(path)
         if not overwrite:
-            raise FileExistsError(
-                f"{path} holds a dataset of another request ({ {k: meta.get(k) for k in request} }); "
-                "pass overwrite=True to replace it"
-            )
+            raise DatasetRequestError(path, _differences({k: meta.get(k) for k in request}, request))
 
     lock = _lock(path)  # two collections into one path would overwrite each other's episodes
     try:

@@ -68,8 +68,9 @@ __all__ = [
 ]
 
 OBS_KEYS = ("pixels", "state", "block_pose")
-BLOCK_ANGLES = ("radians", "cos_sin")
 """Observation keys :class:`PushTEnv` can emit (``coverage`` and ``is_success`` are always there)."""
+BLOCK_ANGLES = ("radians", "cos_sin")
+"""Codes of the block angle in ``block_pose`` (``PushTEnv(block_angle=...)``)."""
 LAYER_NAMES = ("background", "goal", "block", "agent")
 """Channels of ``pixels_layers``; what is left (255 - sum) is the walls and contact markers."""
 SIM_STATE_FIELDS = (

@@ -252,7 +252,7 @@ def make_dataset(cfg: Any, *, progress: bool = True):
     n = int(_get(cfg, "data.n_episodes", 40))
     path = _dataset_path(cfg)
     kwargs = _env_kwargs(cfg)
-    shared = _get(cfg, "data.path", None) is not None and path != Path(_get(cfg, "output_dir", "outputs")) / "demos"
+    shared = path != Path(_get(cfg, "output_dir", "outputs")) / "demos"  # another run's (or a user's) folder
     keep = shared or bool(_get(cfg, "resume", False))
     try:
         collect_demonstrations(partial(_build_env, task, 1), make_expert(cfg), n, path, seeds=first_seed,

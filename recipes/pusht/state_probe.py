@@ -36,7 +36,7 @@ def features(state: np.ndarray, angle: str) -> np.ndarray:
         if angle == "radians":
             raise ValueError("--angle radians needs demonstrations with the angle in radians (env.block_angle=radians)")
         return np.concatenate([xy, state[:, 4:6]], 1)
-    theta = state[:, 4:5]
+    theta = state[:, 4:5]  # radians: scaled, and a zero column so that both codes are 6 wide
     code = np.concatenate([np.cos(theta), np.sin(theta)], 1) if angle == "cos_sin" else np.concatenate(
         [theta / math.pi, np.zeros_like(theta)], 1)
     return np.concatenate([xy, code], 1)

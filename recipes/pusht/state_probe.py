@@ -6,8 +6,8 @@ seeds like the recipe's tables (mean over seeds of the per-episode maximum rewar
 the agent and block pose, so it tells apart what the data allows from what AWP learns of it in a
 budget, and how the block angle should be coded::
 
-    python recipes/pusht/state_probe.py outputs/pusht/main/demos --angle cos_sin   # 0.40 (2026-12-15)
-    python recipes/pusht/state_probe.py outputs/pusht/main/demos --angle radians   # 0.19
+    python recipes/pusht/state_probe.py outputs/pusht/main/demos --angle cos_sin   # 0.369 (2026-12-15)
+    python recipes/pusht/state_probe.py outputs/pusht/main/demos --angle radians   # 0.187
 
 The demonstrations must hold the privileged state (``env.block_pose_in_state=true``): agent x, y,
 block x, y and the angle in radians (5 values; ``--angle radians`` needs these) or as cos, sin (6).

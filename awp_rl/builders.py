@@ -472,7 +472,7 @@ def make_trainer(cfg: Any, policy, storage, *, dist_info=None, logger=None, loss
     """The :class:`~awp_rl.training.Trainer` of ``cfg.train`` / ``cfg.optim`` for ``policy`` on ``storage``.
 
     Checkpoints go to ``<output_dir>/checkpoints`` (``train.checkpoint_every``); the EMA, clipping,
-    bf16 and logging settings come from ``cfg.train``. ``loss`` defaults to :func:`make_loss`.
+    bf16, compile and logging settings come from ``cfg.train``. ``loss`` defaults to :func:`make_loss`.
     """
     from awp_rl.training import DistInfo, Trainer
 
@@ -490,6 +490,7 @@ def make_trainer(cfg: Any, policy, storage, *, dist_info=None, logger=None, loss
         checkpoint_dir=Path(_get(cfg, "output_dir", "outputs")) / "checkpoints", logger=logger,
         progress=bool(_get(cfg, "train.progress", True)), dist_info=dist_info,
         checkpoint_extra={"recipe_config": OmegaConf.to_container(cfg, resolve=True)},
+        compile=bool(_get(cfg, "train.compile", False)),
     )
 
 

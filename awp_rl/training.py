@@ -149,6 +149,10 @@ class Trainer:
         ema_decay: EMA decay (with warm-up, :func:`ema_with_warmup`); ``None`` disables the EMA.
         bf16: run the forward pass under ``torch.autocast(dtype=bfloat16)`` (on CPUs with AMX,
             faster for the larger presets; slower for ``tiny``, whose matmuls are too small).
+        compile: run the policy's blocks through :func:`torch.compile`
+            (:meth:`~awp_rl.modules.AdaWorldPolicy.compile_blocks`, static shapes; the EMA copy
+            stays eager). The loss must keep the batch layout fixed: an ``AWPLoss`` that mixes
+            the modes needs ``mode_split="exact"``.
         log_every: log the mean loss, lr, grad norm and samples/s every this many steps.
         checkpoint_every: write ``checkpoint_dir/last.pt`` every this many steps (0: only at the end).
         checkpoint_dir: where checkpoints go (``None``: never written).
@@ -179,13 +183,22 @@ class Trainer:
                  grad_clip: float | None = 1.0, ema_decay: float | None = 0.999, bf16: bool = False,
                  log_every: int = 10, checkpoint_every: int = 0, checkpoint_dir: str | os.PathLike | None = None,
                  logger=None, progress: bool = True, dist_info: DistInfo | None = None,
-                 checkpoint_extra: dict | None = None) -> None:
+                 checkpoint_extra: dict | None = None, compile: bool = False) -> None:
         if int(steps) < 0:
             raise ValueError(f"Trainer: steps must be >= 0, got {steps}")
         if int(log_every) < 1:
             raise ValueError(f"Trainer: log_every must be >= 1, got {log_every}")
         if int(checkpoint_every) < 0:
             raise ValueError(f"Trainer: checkpoint_every must be >= 0, got {checkpoint_every}")
+        if compile:
+            split = getattr(loss_module, "mode_split", "exact")
+            p_action = getattr(loss_module, "p_action", 1.0)
+            if split != "exact" and 0.0 < p_action < 1.0:
+                raise ValueError(f"Trainer(compile=True): the loss splits the batch with mode_split={split!r}, so "
+                                 "the mode-I/II halves change size every step and each size recompiles; use "
+                                 "AWPLoss(mode_split='exact') (recipes: loss.mode_split=exact)")
+            if not hasattr(policy, "compile_blocks"):
+                raise TypeError(f"Trainer(compile=True) needs an AdaWorldPolicy, got {type(policy).__name__}")
         self.policy = policy
         self.loss_module = loss_module
         self.sampler = sampler
@@ -217,6 +230,9 @@ class Trainer:
         if ema_decay is not None:
             self.ema = AveragedModel(policy, multi_avg_fn=ema_with_warmup(float(ema_decay)))
             self.ema.requires_grad_(False)
+        self.compile = bool(compile)
+        if self.compile:  # after the EMA's deep copy, which keeps eager blocks
+            policy.compile_blocks()
 
     # -- the policy to evaluate ----------------------------------------------------------------
     @property

@@ -3,6 +3,7 @@
     python benchmarks/bench_train_step.py                       # tiny and small, batch 32, 2 threads
     python benchmarks/bench_train_step.py --threads 1 --clock cpu --batch 64
     python benchmarks/bench_train_step.py --presets small paper --paper-depth 2   # + a paper-width slice
+    python benchmarks/bench_train_step.py --presets small --batch 128 --dtypes bf16 --compile   # + torch.compile rows
 
 For each preset and precision: samples/s, achieved TFLOP/s and its ratio to this machine's bf16
 matmul peak, measured in the same process before and after the steps (best of both; the larger
@@ -14,12 +15,17 @@ Shapes are the PushT recipe's (``recipes/pusht/config.yaml``): 64² frames, pixe
 of patch 8 (8x8x192 latents, 16 world-model tokens per frame), history 2, action horizon 16,
 2 imagined frames, p_action 0.5 (the batch splits into a mode-I and a mode-II half). The loss's
 generator is re-seeded before every step, so each step does exactly the same work.
+
+``--compile`` measures every configuration a second time with the policy's blocks through
+``torch.compile`` (``AdaWorldPolicy.compile_blocks``; dtype column ``<dtype>+compile``), same
+process, same batch, and prints the compilation time (the first compiled step).
 """
 from __future__ import annotations
 
 import argparse
 import os
 import sys
+import time
 
 import torch
 
@@ -36,7 +42,7 @@ def build_step(preset: str, batch: int, bf16: bool, args):
                            depth=args.paper_depth if wide else None)
     td = C.make_batch(policy, batch, args.image_size)
     gen = torch.Generator()
-    loss_fn = AWPLoss(policy, p_action=args.p_action, generator=gen)
+    loss_fn = AWPLoss(policy, p_action=args.p_action, generator=gen, mode_split=args.mode_split)
     params = [p for p in policy.parameters() if p.requires_grad]
     opt = torch.optim.AdamW(params, lr=1e-4, fused=args.fused_adamw)
 
@@ -64,6 +70,10 @@ def main(argv=None) -> None:
     parser.add_argument("--paper-depth", type=int, default=2,
                         help="blocks per stream when a preset is paper/paper_sim (a paper-width slice)")
     parser.add_argument("--p-action", type=float, default=0.5)
+    parser.add_argument("--mode-split", choices=["bernoulli", "exact"], default="bernoulli",
+                        help="AWPLoss mode_split (the generator is re-seeded every step either way)")
+    parser.add_argument("--compile", action="store_true",
+                        help="also measure each configuration with torch.compile'd blocks (compile_blocks)")
     parser.add_argument("--fused-adamw", action=argparse.BooleanOptionalAction, default=True,
                         help="torch's fused CPU AdamW kernel (default) or the per-parameter loop")
     parser.add_argument("--repeats", type=int, default=3)
@@ -88,6 +98,16 @@ def main(argv=None) -> None:
                 sec = t.clock(args.clock)
                 rows.append([preset, dt, batch, counts, n_params / 1e6, flops / 1e9, sec, batch / sec,
                              flops / sec / 1e12, t.wall, t.cpu])
+                if args.compile:
+                    policy.compile_blocks()
+                    start = time.perf_counter()
+                    step()
+                    compile_s = time.perf_counter() - start
+                    print(f"{preset} {dt} batch {batch}: compiled in {compile_s:.0f} s wall (first step)", flush=True)
+                    t = C.timeit(step, repeats=args.repeats, warmup=1)
+                    sec = t.clock(args.clock)
+                    rows.append([preset, f"{dt}+compile", batch, counts, n_params / 1e6, flops / 1e9, sec,
+                                 batch / sec, flops / sec / 1e12, t.wall, t.cpu])
                 del policy, step
     peak_after = C.matmul_peak(torch.bfloat16, args.peak_sizes)
     best = {n: min(peak_before[n], peak_after[n], key=lambda x: x.clock(args.clock)) for n in peak_before}
@@ -102,7 +122,7 @@ def main(argv=None) -> None:
                   for p, dt, b, _, m, g, s, sps, tf, w, c in rows]
     print(C.table(headers, table_rows, title=f"AWPLoss fwd+bwd+AdamW (fused={args.fused_adamw}), {args.image_size}² frames, "
                                              f"patch {args.patch}, p_action {args.p_action}"))
-    print("tokens per sample:", {p: c for p, _, _, c, *_ in rows[:: max(1, len(args.dtypes) * len(args.batch))]})
+    print("tokens per sample:", {r[0]: r[3] for r in rows})
 
 
 if __name__ == "__main__":

@@ -278,3 +278,29 @@ def test_constructor_errors_are_named():
         AWPLoss(_make_policy(wm=False, force=False, randomise=False), p_action=0.5)
     with pytest.raises(TypeError, match="AdaWorldPolicy"):
         AWPLoss(torch.nn.Linear(2, 2))
+
+
+@pytest.mark.parametrize("p_action,b", [(0.5, 8), (0.9, 64), (0.3, 5)])
+def test_exact_mode_split_keeps_the_sizes_and_the_per_sample_probability(p_action, b):
+    """``mode_split="exact"``: every draw puts floor or ceil of p*B samples in mode I, their mean is p*B,
+    and over draws each sample is in mode I with probability p (the Bernoulli split varies far more)."""
+    loss = _loss(_make_policy(randomise=False), p_action, mode_split="exact")
+    draws = torch.stack([loss.sample_modes(b) for _ in range(2000)])  # [draws, B]
+    counts = draws.sum(1)
+    expected = p_action * b
+    assert set(counts.tolist()) <= {int(expected), int(expected) + 1}
+    assert counts.float().mean().item() == pytest.approx(expected, abs=0.05)
+    assert draws.float().mean(0).sub(p_action).abs().max() < 0.05
+    bernoulli = _loss(_make_policy(randomise=False), p_action)
+    spread = torch.stack([bernoulli.sample_modes(b).sum() for _ in range(200)])
+    assert len(set(spread.tolist())) > 2
+
+
+def test_exact_mode_split_loss_counts_its_halves():
+    """The loss of an exact split weights each mode by its share, like the Bernoulli split."""
+    policy = _make_policy()
+    losses = _loss(policy, 0.5, mode_split="exact")(_make_td(b=4))
+    assert losses["fraction_act"].item() == 0.5
+    assert all(losses[k].item() > 0 for k in LOSSES)
+    with pytest.raises(ValueError, match="mode_split must be one of .* got 'half'"):
+        _loss(policy, 0.5, mode_split="half")

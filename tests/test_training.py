@@ -230,6 +230,43 @@ def test_fused_adamw_is_opt_in_and_steps_like_the_default():
     assert not torch.equal(params[0].detach(), torch.linspace(-1, 1, 7))
 
 
+# torch's own Inductor import (torch.utils.mkldnn) warns about torch.jit.script_method, and Dynamo reads
+# the .grad of the activations it takes as graph inputs (non-leaf tensors)
+@pytest.mark.filterwarnings("ignore:`torch.jit.script_method` is deprecated:DeprecationWarning")
+@pytest.mark.filterwarnings("ignore:The .grad attribute of a Tensor that is not a leaf Tensor:UserWarning")
+def test_compiled_blocks_train_like_eager_and_keep_the_ema_eager():
+    """``Trainer(compile=True)``: the same steps as eager (losses and weights within float reassociation),
+    through the compiled blocks, while the EMA copy keeps eager ones; ``compile_blocks(False)`` restores eager."""
+    from awp_rl.modules.fusion import run_blocks
+
+    cfg = _cfg(**{"train.steps": 3, "loss.mode_split": "exact",  # one block per stream: compiles faster
+                  "model.sizes.world_model.depth": 1, "model.sizes.action_expert.depth": 1})
+    storage = _storage()
+    runs = {}
+    for compile in (False, True):
+        policy = B.make_policy(cfg, normalizers=B.make_normalizers(cfg, storage))
+        opt = B.make_optimizer(cfg, policy.parameters())
+        torch.manual_seed(123)
+        trainer = Trainer(policy, B.make_loss(cfg, policy), B.make_sampler(cfg, storage), opt, steps=3,
+                          ema_decay=0.9, log_every=1, progress=False, compile=compile)
+        runs[compile] = (trainer, [v for _, v in trainer.train().history])
+    (eager, eager_hist), (compiled, compiled_hist) = runs[False], runs[True]
+    assert compiled.policy._full_blocks is not run_blocks and compiled.eval_policy._full_blocks is run_blocks
+    assert compiled_hist == pytest.approx(eager_hist, rel=1e-4)
+    for (k, a), b in zip(eager.policy.state_dict().items(), compiled.policy.state_dict().values()):
+        torch.testing.assert_close(b, a, rtol=1e-4, atol=1e-5, msg=k)
+    compiled.policy.compile_blocks(False)
+    assert compiled.policy._full_blocks is run_blocks
+
+
+def test_compile_needs_a_fixed_mode_split():
+    cfg = _cfg()  # mode_split bernoulli, p_action 0.5: the halves change size every step
+    policy = B.make_policy(cfg)
+    with pytest.raises(ValueError, match=r"mode_split='bernoulli'.*loss.mode_split=exact"):
+        Trainer(policy, B.make_loss(cfg, policy), None, B.make_optimizer(cfg, policy.parameters()), steps=1,
+                compile=True)
+
+
 # ------------------------------------------------------------------------------------- tokenizer
 def test_tokenizer_training_lowers_reconstruction_and_is_cached(tmp_path):
     g = torch.Generator().manual_seed(0)

@@ -172,7 +172,7 @@ class AdaWorldPolicy(TensorDictModuleBase):
         self.x0_prediction = tuple(x0_prediction)
         # the two passes of cached sampling: known tokens once per chunk, targets every step (compile_sampling)
         self._known_blocks = self._step_blocks = run_blocks
-        self._full_blocks = run_blocks  # the uncached pass (training and sampling); compiled only in for_inference()
+        self._full_blocks = run_blocks  # the uncached pass (training and sampling); compile_blocks(), for_inference()
         self._autocast_dtype: torch.dtype | None = None  # an inference copy in reduced precision (for_inference)
         self._frozen_versions: int | None = None  # weight versions an inference copy was compiled with
         self.primary = next(iter(streams))
@@ -526,6 +526,25 @@ class AdaWorldPolicy(TensorDictModuleBase):
         kwargs = {"dynamic": False, **compile_kwargs}
         self._known_blocks = torch.compile(run_blocks, **kwargs)
         self._step_blocks = torch.compile(run_blocks, **kwargs)
+        return self
+
+    def compile_blocks(self, enable: bool = True, **compile_kwargs) -> "AdaWorldPolicy":
+        """Run the uncached pass through the blocks (training's forward and backward, uncached
+        sampling, AdaOL updates) through :func:`torch.compile` with live weights; ``enable=False``
+        restores eager.
+
+        Inductor fuses the element-wise work between the matmuls (norms, RoPE, modulation, GELU,
+        casts) that dominates a step at ``small`` widths: ``small``, bf16, one CPU core, 1.4-1.55x per
+        training step after 3.5-5 minutes of compilation (``benchmarks/bench_train_step.py --compile``).
+        Shapes are static by default (``dynamic=False``): each new batch layout compiles once, so
+        train with ``AWPLoss(mode_split="exact")``, whose mode-I/II halves keep one or two sizes.
+        Parameter names, ``state_dict`` and checkpoints are unchanged; a deep copy shares the
+        compiled function (and compiles its own graphs on first use). Needs a C++ compiler on CPU.
+        """
+        if not enable:
+            self._full_blocks = run_blocks
+            return self
+        self._full_blocks = torch.compile(run_blocks, **{"dynamic": False, **compile_kwargs})
         return self
 
     def for_inference(self, dtype: torch.dtype | None = torch.bfloat16, compile: bool = True,

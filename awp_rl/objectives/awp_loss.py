@@ -24,6 +24,7 @@ from awp_rl.modules.policy import AdaWorldPolicy, AWPKeys, Prepared
 from awp_rl.modules.sampler import Flow, expand_mask
 
 TIME_SAMPLERS = ("logit_normal", "uniform")
+MODE_SPLITS = ("bernoulli", "exact")
 
 
 def _subset(p: Prepared, idx: torch.Tensor) -> Prepared:
@@ -44,6 +45,12 @@ class AWPLoss(LossModule):
     Keyword Args:
         p_action: probability of mode I per sample (1.0 = action expert only, the paper's
             "w/o world-model supervision"; 0.0 = mode II only, the AdaOL loss).
+        mode_split: how the batch is split between the modes. ``"bernoulli"``: each sample draws
+            its mode independently (the number in mode I varies from step to step).
+            ``"exact"``: ``p_action * B`` samples (stochastically rounded) of a random permutation
+            take mode I: each sample still has probability ``p_action``, but the two halves keep
+            one or two sizes, so a compiled model (:meth:`AdaWorldPolicy.compile_blocks`) does not
+            recompile every step.
         time_sampling: ``"logit_normal"`` (t = sigmoid(N(mean, std))) or ``"uniform"``.
         logit_mean, logit_std: parameters of the logit-normal.
         action_weight, world_model_weight, force_weight: loss weights.
@@ -88,7 +95,7 @@ class AWPLoss(LossModule):
 
     def __init__(self, policy: AdaWorldPolicy, *, p_action: float = 0.5, time_sampling: str = "logit_normal",
                  logit_mean: float = 0.0, logit_std: float = 1.0, action_weight: float = 1.0,
-                 world_model_weight: float = 1.0, force_weight: float = 1.0,
+                 world_model_weight: float = 1.0, force_weight: float = 1.0, mode_split: str = "bernoulli",
                  generator: torch.Generator | None = None) -> None:
         if not isinstance(policy, AdaWorldPolicy):
             raise TypeError(f"AWPLoss: expected an AdaWorldPolicy, got {type(policy).__name__}")
@@ -96,6 +103,8 @@ class AWPLoss(LossModule):
             raise ValueError(f"AWPLoss: p_action must be in [0, 1], got {p_action}")
         if time_sampling not in TIME_SAMPLERS:
             raise ValueError(f"AWPLoss: time_sampling must be one of {TIME_SAMPLERS}, got {time_sampling!r}")
+        if mode_split not in MODE_SPLITS:
+            raise ValueError(f"AWPLoss: mode_split must be one of {MODE_SPLITS}, got {mode_split!r}")
         if p_action > 0 and not policy.has("action"):
             raise ValueError("AWPLoss: p_action > 0 needs an action expert in the policy")
         if p_action < 1 and not (policy.has("world_model") or policy.has("force")):
@@ -106,6 +115,7 @@ class AWPLoss(LossModule):
         self.policy = policy
         self.p_action = p_action
         self.time_sampling = time_sampling
+        self.mode_split = mode_split
         self.logit_mean = logit_mean
         self.logit_std = logit_std
         self.weights = {"action": action_weight, "world_model": world_model_weight, "force": force_weight}
@@ -156,6 +166,16 @@ class AWPLoss(LossModule):
         z = torch.randn(n, generator=self.generator) * self.logit_std + self.logit_mean
         return torch.sigmoid(z).to(device)
 
+    def sample_modes(self, b: int) -> torch.Tensor:
+        """Bool ``[b]``: which samples of a batch take mode I (see ``mode_split``)."""
+        if self.mode_split == "bernoulli":
+            return torch.rand(b, generator=self.generator) < self.p_action
+        expected = self.p_action * b
+        n_act = int(expected) + int(float(torch.rand((), generator=self.generator)) < expected - int(expected))
+        mode_act = torch.zeros(b, dtype=torch.bool)
+        mode_act[torch.randperm(b, generator=self.generator)[:n_act]] = True
+        return mode_act
+
     def _flow_loss(self, p: Prepared, mode: str, weights: dict[str, torch.Tensor | None]) -> dict[str, torch.Tensor]:
         """Noise the targets of ``mode``'s flow at random t, predict, masked MSE per stream."""
         flow = self.policy.flow(p, mode)
@@ -187,7 +207,7 @@ class AWPLoss(LossModule):
         p = policy.prepare(tensordict, future=self.p_action < 1, action=policy.has("action"), keys=self._policy_keys())
         b = p.batch
         device = p.action.device if p.action is not None else (p.latents.device if p.latents is not None else p.force.device)
-        mode_act = (torch.rand(b, generator=self.generator) < self.p_action).to(device)
+        mode_act = self.sample_modes(b).to(device)
         zero = torch.zeros((), device=device)
         losses = {"action": zero, "world_model": zero, "force": zero}
         n_act = int(mode_act.sum())

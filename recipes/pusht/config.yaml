@@ -50,6 +50,7 @@ model:
 loss:
   p_action: 0.9            # probability of mode I per sample (paper: both modes); 1.0 = no world-model loss
   time_sampling: logit_normal
+  mode_split: bernoulli     # per-sample modes (paper); exact = p_action * B of them, fixed sizes (train.compile)
 
 optim:
   lr: 6.0e-3
@@ -65,6 +66,7 @@ train:
   grad_clip: 1.0
   ema_decay: 0.995
   bf16: false              # autocast bf16 on CPU: faster for `small`, slower for `tiny` (measured)
+  compile: false           # torch.compile the blocks (needs loss.mode_split=exact); small, bf16, one core: 1.4-1.55x per step after 3.5-5 min compiling
   log_every: 25
   checkpoint_every: 500
   progress: true

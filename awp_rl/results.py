@@ -139,8 +139,11 @@ def results_table(rows: Iterable[SuiteRow | Mapping], *, methods: Sequence[str] 
 def adaol_gains(rows: Iterable[SuiteRow | Mapping], base: str = "AWP", adapted: str = "AWP(ol)") -> list[dict]:
     """Per domain: the score of ``adapted`` minus that of ``base``, with a standard error and the seed count.
 
-    The standard error is that of the difference of two independent means (the seeds are shared,
-    but the episodes differ once the policy adapts).
+    When both cells ran the same evaluation seeds (the protocol's trials are the AWP row's seeds)
+    the difference is paired by seed — each seed starts both policies from the same scene, so the
+    scene's difficulty cancels — and ``gain_sem`` is the standard error of the mean per-seed
+    difference (``paired`` True). Otherwise it is that of two independent means (``paired`` False).
+    ``unpaired_sem`` is always the latter.
     """
     rows = _rows(rows)
     cell = {(r.method, r.domain): r.result for r in rows}
@@ -149,9 +152,18 @@ def adaol_gains(rows: Iterable[SuiteRow | Mapping], base: str = "AWP", adapted: 
         if (base, d) not in cell or (adapted, d) not in cell:
             continue
         b, a = cell[base, d], cell[adapted, d]
+        unpaired = math.hypot(a.score_sem, b.score_sem)
+        sem, paired = unpaired, False
+        b_by_seed = {e.seed: e.score for e in b.episodes}
+        a_by_seed = {e.seed: e.score for e in a.episodes}
+        if len(b_by_seed) > 1 and b_by_seed.keys() == a_by_seed.keys() and len(b_by_seed) == len(b.episodes):
+            diffs = [a_by_seed[k] - b_by_seed[k] for k in b_by_seed]
+            mean = sum(diffs) / len(diffs)
+            var = sum((x - mean) ** 2 for x in diffs) / (len(diffs) - 1)
+            sem, paired = math.sqrt(var / len(diffs)), True
         out.append({"domain": d, "base": b.score, "adapted": a.score, "gain": a.score - b.score,
-                    "gain_sem": math.hypot(a.score_sem, b.score_sem), "n_seeds": min(a.n_episodes, b.n_episodes),
-                    "success_gain": a.success_rate - b.success_rate})
+                    "gain_sem": sem, "paired": paired, "unpaired_sem": unpaired,
+                    "n_seeds": min(a.n_episodes, b.n_episodes), "success_gain": a.success_rate - b.success_rate})
     return out
 
 
@@ -161,7 +173,8 @@ def _gains_text(gains: list[dict], base: str, adapted: str) -> str:
         helped = abs(g["gain"]) > 2 * g["gain_sem"]
         verdict = ("helped" if g["gain"] > 0 else "hurt") if helped else "no clear change"
         lines.append(f"- {DOMAIN_LABELS.get(g['domain'], g['domain'])}: {base} {g['base']:.3f} -> {adapted} "
-                     f"{g['adapted']:.3f} ({g['gain']:+.3f} ± {g['gain_sem']:.3f}, {g['n_seeds']} seeds): {verdict}")
+                     f"{g['adapted']:.3f} ({g['gain']:+.3f} ± {g['gain_sem']:.3f}, "
+                     f"{'paired over ' if g.get('paired') else ''}{g['n_seeds']} seeds): {verdict}")
     return "\n".join(lines)
 
 

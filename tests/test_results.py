@@ -82,6 +82,25 @@ def test_adaol_gains():
     assert adaol_gains(_rows(), base="AWP", adapted="missing") == []
 
 
+def test_adaol_gains_pair_by_seed():
+    """Seeds of very different difficulty, AdaOL +0.01 on every one: paired, the gain is far outside its
+    standard error (0 here); unpaired, the seeds' spread hides it. Cells of other seeds fall back to unpaired."""
+    from awp_rl.results import _gains_text
+
+    def row(method, scores, seeds=None):
+        seeds = range(len(scores)) if seeds is None else seeds
+        eps = [EpisodeRecord(s, x, False, 100) for s, x in zip(seeds, scores)]
+        return SuiteRow(method, "texture", EvalResult.from_episodes(eps, 1.0))
+
+    base = [0.1, 0.9, 0.3, 0.7, 0.5]
+    (g,) = adaol_gains([row("AWP", base), row("AWP(ol)", [x + 0.01 for x in base])])
+    assert g["paired"] and g["gain"] == pytest.approx(0.01) and g["gain_sem"] == pytest.approx(0.0, abs=1e-9)
+    assert g["unpaired_sem"] > 0.1
+    assert "(+0.010 ± 0.000, paired over 5 seeds): helped" in _gains_text([g], "AWP", "AWP(ol)")
+    (g,) = adaol_gains([row("AWP", base), row("AWP(ol)", base, seeds=range(10, 15))])
+    assert not g["paired"] and g["gain_sem"] == pytest.approx(g["unpaired_sem"])
+
+
 def test_png_encoder_roundtrip(tmp_path):
     img = torch.randint(0, 256, (3, 5, 7), dtype=torch.uint8)
     np.testing.assert_array_equal(_png_pixels(encode_png(img)), img.permute(1, 2, 0).numpy())

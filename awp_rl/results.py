@@ -16,6 +16,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import statistics
 import struct
 import zlib
 from collections.abc import Iterable, Mapping, Sequence
@@ -158,9 +159,7 @@ def adaol_gains(rows: Iterable[SuiteRow | Mapping], base: str = "AWP", adapted: 
         a_by_seed = {e.seed: e.score for e in a.episodes}
         if len(b_by_seed) > 1 and b_by_seed.keys() == a_by_seed.keys() and len(b_by_seed) == len(b.episodes):
             diffs = [a_by_seed[k] - b_by_seed[k] for k in b_by_seed]
-            mean = sum(diffs) / len(diffs)
-            var = sum((x - mean) ** 2 for x in diffs) / (len(diffs) - 1)
-            sem, paired = math.sqrt(var / len(diffs)), True
+            sem, paired = statistics.stdev(diffs) / math.sqrt(len(diffs)), True
         out.append({"domain": d, "base": b.score, "adapted": a.score, "gain": a.score - b.score,
                     "gain_sem": sem, "paired": paired, "unpaired_sem": unpaired,
                     "n_seeds": min(a.n_episodes, b.n_episodes), "success_gain": a.success_rate - b.success_rate})

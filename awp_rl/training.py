@@ -230,8 +230,7 @@ class Trainer:
         if ema_decay is not None:
             self.ema = AveragedModel(policy, multi_avg_fn=ema_with_warmup(float(ema_decay)))
             self.ema.requires_grad_(False)
-        self.compile = bool(compile)
-        if self.compile:  # after the EMA's deep copy, which keeps eager blocks
+        if compile:  # after the EMA's deep copy, which keeps eager blocks
             policy.compile_blocks()
 
     # -- the policy to evaluate ----------------------------------------------------------------

@@ -157,7 +157,8 @@ def adaol_gains(rows: Iterable[SuiteRow | Mapping], base: str = "AWP", adapted: 
         sem, paired = unpaired, False
         b_by_seed = {e.seed: e.score for e in b.episodes}
         a_by_seed = {e.seed: e.score for e in a.episodes}
-        if len(b_by_seed) > 1 and b_by_seed.keys() == a_by_seed.keys() and len(b_by_seed) == len(b.episodes):
+        if (len(b_by_seed) > 1 and b_by_seed.keys() == a_by_seed.keys()
+                and len(b_by_seed) == len(b.episodes) and len(a_by_seed) == len(a.episodes)):
             diffs = [a_by_seed[k] - b_by_seed[k] for k in b_by_seed]
             sem, paired = statistics.stdev(diffs) / math.sqrt(len(diffs)), True
         out.append({"domain": d, "base": b.score, "adapted": a.score, "gain": a.score - b.score,

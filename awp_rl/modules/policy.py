@@ -577,7 +577,7 @@ class AdaWorldPolicy(TensorDictModuleBase):
             quiet = {"autotune_num_choices_displayed": 0, "max_autotune_report_choices_stats": False}
             options = {"freezing": True, "max_autotune": True, **quiet, **compile_options}
             fast.compile_sampling(options=options)
-            fast._full_blocks = torch.compile(run_blocks, dynamic=False, options=options)
+            fast.compile_blocks(options=options)
             fast._frozen_versions = fast._weight_versions()
         return fast
 

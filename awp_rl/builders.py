@@ -502,7 +502,8 @@ _CONTACT_SHIFTS = {"tilt": {"tilt_deg": 10.0}, "friction": {"friction": 0.2}, "m
 def make_domains(cfg: Any, domains=None) -> dict[str, Callable]:
     """``{domain: env_factory(seed)}`` for ``eval.domains`` (policy history ``T_c``).
 
-    PushT: ``original``, ``texture``, ``light``, ``color`` (the visual shifts). Contact: ``original``
+    PushT: ``original``, ``texture``, ``light``, ``color`` (the visual shifts) and ``texture@<k>``
+    (one texture, drawn from seed ``k``, kept in every episode and trial). Contact: ``original``
     and physical shifts, given as names of the defaults (``tilt``, ``friction``, ``mass``) or as a
     mapping ``{name: {tilt_deg, friction, mass_scale}}``.
 
@@ -515,9 +516,18 @@ def make_domains(cfg: Any, domains=None) -> dict[str, Callable]:
     if isinstance(domains, str):
         domains = [domains]
     if task == "pusht":
-        bad = [d for d in domains if d not in _PUSHT_DOMAINS]
+        from awp_rl.envs.pusht import shift_kind
+
+        bad = []
+        for d in domains:
+            try:
+                if d != "original":
+                    shift_kind(d)
+            except ValueError:
+                bad.append(d)
         if bad:
-            raise ValueError(f"unknown PushT domain(s) {bad}; expected some of {_PUSHT_DOMAINS}")
+            raise ValueError(f"unknown PushT domain(s) {bad}; expected some of {_PUSHT_DOMAINS} "
+                             "or 'texture@<k>' (k a non-negative int)")
         return {d: make_env_factory(cfg, shift=None if d == "original" else d) for d in domains}
     if isinstance(domains, Mapping):
         shifts = dict(domains)

@@ -32,6 +32,7 @@ from awp_rl.evaluation import SuiteRow
 
 __all__ = [
     "DOMAIN_LABELS",
+    "domain_label",
     "results_dir",
     "atomic_write_bytes",
     "atomic_write_text",
@@ -49,6 +50,18 @@ __all__ = [
 
 DOMAIN_LABELS = {"original": "original", "texture": "texture", "light": "random light", "color": "random color"}
 """Column labels of the paper's Variant-PushT table; other domain names are shown as they are."""
+
+
+def domain_label(domain: str) -> str:
+    """A domain's column label: :data:`DOMAIN_LABELS`, ``texture@3`` -> ``texture 3 (fixed)``.
+
+    >>> domain_label("light"), domain_label("texture@3"), domain_label("tilt")
+    ('random light', 'texture 3 (fixed)', 'tilt')
+    """
+    kind, sep, arg = str(domain).partition("@")
+    if sep and kind == "texture":
+        return f"texture {arg} (fixed)"
+    return DOMAIN_LABELS.get(domain, domain)
 
 
 def results_dir(recipe: str, root: str | os.PathLike = "results") -> Path:
@@ -116,7 +129,7 @@ def results_table(rows: Iterable[SuiteRow | Mapping], *, methods: Sequence[str] 
     domains = list(domains) if domains is not None else _ordered(r.domain for r in rows)
     cell = {(r.method, r.domain): r.result for r in rows}
     best = {d: max((cell[m, d].score for m in methods if (m, d) in cell), default=None) for d in domains}
-    lines = ["| method | " + " | ".join(DOMAIN_LABELS.get(d, d) for d in domains) + " |",
+    lines = ["| method | " + " | ".join(domain_label(d) for d in domains) + " |",
              "|---" * (len(domains) + 1) + "|"]
     for m in methods:
         cells = []
@@ -172,7 +185,7 @@ def _gains_text(gains: list[dict], base: str, adapted: str) -> str:
     for g in gains:
         helped = abs(g["gain"]) > 2 * g["gain_sem"]
         verdict = ("helped" if g["gain"] > 0 else "hurt") if helped else "no clear change"
-        lines.append(f"- {DOMAIN_LABELS.get(g['domain'], g['domain'])}: {base} {g['base']:.3f} -> {adapted} "
+        lines.append(f"- {domain_label(g['domain'])}: {base} {g['base']:.3f} -> {adapted} "
                      f"{g['adapted']:.3f} ({g['gain']:+.3f} ± {g['gain_sem']:.3f}, "
                      f"{'paired over ' if g.get('paired') else ''}{g['n_seeds']} seeds): {verdict}")
     return "\n".join(lines)
@@ -270,7 +283,7 @@ def plot_scores(rows: Iterable[SuiteRow | Mapping], path: str | os.PathLike, *, 
         ys = [cell[m, d].score if (m, d) in cell else float("nan") for d in domains]
         es = [cell[m, d].score_sem if (m, d) in cell else 0.0 for d in domains]
         ax.bar(xs, ys, width, yerr=es, label=m, capsize=2)
-    ax.set_xticks(range(len(domains)), [DOMAIN_LABELS.get(d, d) for d in domains])
+    ax.set_xticks(range(len(domains)), [domain_label(d) for d in domains])
     ax.set_ylim(0, 1.05)
     ax.set_ylabel("score")
     ax.legend(fontsize="small", ncols=min(4, len(methods)))
@@ -298,7 +311,7 @@ def plot_adaol_trials(trials: Sequence[Mapping] | Mapping[str, Sequence[Mapping]
         xs = [int(t.get("trial", i + 1)) for i, t in enumerate(items)]
         disc = [t.get("discrepancy") for t in items]
         score = [t.get("score", t.get("max_reward", t.get("success"))) for t in items]
-        label = DOMAIN_LABELS.get(name, name) or None
+        label = domain_label(name) or None
         if any(v is not None for v in disc):
             ax_d.plot(xs, [float("nan") if v is None else float(v) for v in disc], marker=".", label=label)
         ax_s.plot(xs, [float("nan") if v is None else float(v) for v in score], marker=".", label=label)

@@ -342,3 +342,17 @@ def test_eval_sample_seed_reaches_every_sampling_row(monkeypatch):
     cfg["eval"].pop("sample_seed")  # default 0: the seed every committed table was evaluated with
     run_evaluation(cfg, {"m": Method("m", evaluate=custom)}, progress=False)
     assert seen == [7, 0]
+
+
+def test_make_domains_takes_a_persistent_texture():
+    from awp_rl.builders import make_domains
+    from awp_rl.envs.shifts import BackgroundTexture
+
+    cfg = {"env": {"name": "pusht", "image_size": 16}, "eval": {"domains": ["original", "texture@3", "texture"]}}
+    domains = make_domains(cfg)
+    assert list(domains) == ["original", "texture@3", "texture"]
+    seeds = [t.texture_seed for d in ("texture@3", "texture") for t in domains[d](seed=0).transform
+             if isinstance(t, BackgroundTexture)]
+    assert seeds == [3, None]
+    with pytest.raises(ValueError, match=r"texture@x.*texture@<k>"):
+        make_domains(cfg, ["texture@x"])

@@ -163,6 +163,47 @@ class TestTimeVariation:
         assert not torch.equal(a["pixels"][:, both_bg], b["pixels"][:, both_bg])
 
 
+    def test_texture_seed_keeps_one_texture_across_episodes_and_env_seeds(self):
+        """``texture@k``: the same background in every episode of every env seed; another k differs."""
+        actions = _actions(1)
+
+        def first_frames(name, env_seed, n_episodes=2):
+            env = make_pusht_env(image_size=SIZE, seed=env_seed, shift=name)
+            layers_env = PushTEnv(image_size=SIZE, render_layers=True)  # same scene: the background mask
+            layers_env.set_seed(env_seed)
+            out = []
+            for frames in _episodes(env, actions, n_episodes):
+                out.append(frames[0]["pixels"])
+            masks = [layers_env.reset()["pixels_layers"][0] == 255 for _ in range(n_episodes)]
+            return out, masks
+
+        (a0, a1), (m0, m1) = first_frames("texture@3", env_seed=1)
+        (b0, _), (n0, _) = first_frames("texture@3", env_seed=7)
+        (c0, _), (k0, _) = first_frames("texture@4", env_seed=1)
+        (d0, d1), _ = first_frames("texture", env_seed=1)
+        bg = m0 & m1 & n0 & k0
+        assert bg.sum() > 100
+        assert torch.equal(a0[:, bg], a1[:, bg])  # next episode, same texture
+        assert torch.equal(a0[:, bg], b0[:, bg])  # another env seed, same texture
+        assert not torch.equal(a0[:, bg], c0[:, bg])  # another texture seed
+        assert not torch.equal(d0[:, m0 & m1], d1[:, m0 & m1])  # the default still draws per episode
+
+    def test_texture_seed_names(self):
+        from awp_rl.envs.pusht import make_shift, shift_kind
+
+        assert shift_kind("texture@0") == "texture"
+        assert make_shift("texture@12").texture_seed == 12
+        assert make_shift("texture").texture_seed is None
+        assert "texture_seed=12" in repr(make_shift("texture@12"))
+        for bad in ("texture@", "texture@-1", "texture@x", "light@2", "fog"):
+            with pytest.raises(ValueError, match="unknown shift"):
+                make_shift(bad)
+        with pytest.raises(ValueError, match="twice"):
+            make_pusht_env(image_size=SIZE, shift=("texture", "texture@1"))
+        with pytest.raises(ValueError, match="texture_seed"):
+            S.BackgroundTexture(texture_seed=-2)
+
+
 class TestMasks:
     def test_layers_reconstruct_the_frame(self):
         # the renderer's fixed colours blended by the layers give back every non-object pixel

@@ -65,6 +65,7 @@ __all__ = [
     "LayerRenderer",
     "SHIFTS",
     "make_shift",
+    "shift_kind",
 ]
 
 OBS_KEYS = ("pixels", "state", "block_pose")
@@ -386,19 +387,37 @@ SHIFTS = ("color", "texture", "light")
 background colour, texture only swaps the background term, lighting acts on the finished frame."""
 
 
+def shift_kind(name: str) -> str:
+    """The shift of a name: ``"texture@3"`` (one texture, drawn from seed 3, kept in every episode)
+    is a ``"texture"``; the names of :data:`SHIFTS` are themselves.
+
+    >>> shift_kind("texture@3"), shift_kind("light")
+    ('texture', 'light')
+    """
+    kind, sep, arg = str(name).partition("@")
+    if kind not in SHIFTS or (sep and (kind != "texture" or not arg.isdigit())):
+        raise ValueError(f"unknown shift {name!r}; expected one of {SHIFTS}, 'texture@<k>' "
+                         "(k a non-negative int: one texture kept in every episode) or None")
+    return kind
+
+
 def make_shift(name: str, strength: float = 1.0, seed: int | None = None) -> Transform:
-    """Build one visual shift of :mod:`awp_rl.envs.shifts` by name (one of ``SHIFTS``).
+    """Build one visual shift of :mod:`awp_rl.envs.shifts` by name (one of ``SHIFTS``, or
+    ``"texture@<k>"``: the texture drawn from seed ``k``, the same in every episode).
 
     >>> make_shift("light", 0.5).__class__.__name__
     'RandomLighting'
+    >>> make_shift("texture@3").texture_seed
+    3
     """
     from awp_rl.envs import shifts
 
+    kind = shift_kind(name)
+    if kind == "texture" and "@" in name:
+        return shifts.BackgroundTexture(strength=strength, seed=seed, texture_seed=int(name.partition("@")[2]))
     classes = {"texture": shifts.BackgroundTexture, "light": shifts.RandomLighting,
                "color": shifts.RandomColor}
-    if name not in classes:
-        raise ValueError(f"unknown shift {name!r}; expected one of {SHIFTS} or None")
-    return classes[name](strength=strength, seed=seed)
+    return classes[kind](strength=strength, seed=seed)
 
 
 def make_pusht_env(
@@ -421,7 +440,8 @@ def make_pusht_env(
         obs_keys: subset of :data:`OBS_KEYS`.
         seed: seed of the first reset (``None``: unseeded).
         shift: ``"texture"``, ``"light"``, ``"color"``, several of them (applied in the order of
-            :data:`SHIFTS`), or ``None``.
+            :data:`SHIFTS`), or ``None``; ``"texture@<k>"`` keeps one texture (seed ``k``) in every
+            episode instead of drawing a new one at each reset.
         device: device of the env's tensors.
         max_steps: episode length before truncation.
         shift_strength: strength in [0, 1] of every shift.
@@ -437,10 +457,10 @@ def make_pusht_env(
     if int(max_steps) < 1:
         raise ValueError(f"max_steps must be >= 1, got {max_steps!r}")
     names = () if shift is None else (shift,) if isinstance(shift, str) else tuple(shift)
-    unknown = [name for name in names if name not in SHIFTS]
-    if unknown:
-        raise ValueError(f"unknown shift {unknown[0]!r}; expected one of {SHIFTS} or None")
-    names = tuple(name for name in SHIFTS if name in names)
+    kinds = [shift_kind(name) for name in names]
+    if len(set(kinds)) != len(kinds):
+        raise ValueError(f"shift={shift!r} names the same shift twice")
+    names = tuple(sorted(names, key=lambda name: SHIFTS.index(shift_kind(name))))
     obs_keys = tuple(obs_keys)
     if names and "pixels" not in obs_keys:
         raise ValueError(f"shift={shift!r} needs 'pixels' in obs_keys, got {obs_keys}")

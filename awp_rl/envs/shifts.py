@@ -8,7 +8,9 @@ seed given to its env's ``set_seed`` (each worker of a ``ParallelEnv`` then gets
 or, if its env has none, a random seed drawn once. Re-seeding the env restarts the episode count,
 so ``env.set_seed(s)`` replays the same scenes and the same shifts.
 
-- :class:`BackgroundTexture` — per episode, the background becomes a texture.
+- :class:`BackgroundTexture` — the background becomes a texture: a new one per episode, or one
+  texture kept for every episode (``texture_seed``: the test-time shift that persists, which online
+  adaptation can learn across trials).
 - :class:`RandomLighting` — brightness and a spatial gradient, new every step.
 - :class:`RandomColor` — colour of the T block and of the agent, new every step.
 
@@ -196,7 +198,11 @@ class PixelShift(Transform):
         raise NotImplementedError
 
     def __repr__(self) -> str:
-        return f"{type(self).__name__}(strength={self.strength}, seed={self.seed}, in_keys={self.in_keys})"
+        extra = "".join(f", {k}={v}" for k, v in self._repr_extra().items())
+        return f"{type(self).__name__}(strength={self.strength}, seed={self.seed}{extra}, in_keys={self.in_keys})"
+
+    def _repr_extra(self) -> dict:
+        return {}
 
 
 class BackgroundTexture(PixelShift):
@@ -207,6 +213,9 @@ class BackgroundTexture(PixelShift):
             ``[H, W, 3]`` uint8 arrays or image paths (resized to the frame).
         kinds: procedural kinds to draw from (default: all of ``TEXTURE_KINDS``).
         strength: 0 keeps the white background, 1 shows the texture, in between blends.
+        texture_seed: ``None`` draws a new texture at every reset (from the episode's stream);
+            an int keeps one texture, drawn from this seed alone, in every episode of every env
+            whatever their seeds (a persistent shift: ``make_shift("texture@3")``).
         seed, in_keys: see :class:`PixelShift`.
 
     >>> import torch
@@ -228,8 +237,12 @@ class BackgroundTexture(PixelShift):
         strength: float = 1.0,
         seed: int | None = None,
         in_keys: Sequence[NestedKey] | None = None,
+        texture_seed: int | None = None,
     ):
         super().__init__(strength=strength, seed=seed, in_keys=in_keys)
+        if texture_seed is not None and (not isinstance(texture_seed, (int, np.integer)) or texture_seed < 0):
+            raise ValueError(f"texture_seed must be a non-negative int or None, got {texture_seed!r}")
+        self.texture_seed = None if texture_seed is None else int(texture_seed)
         self.kinds = tuple(kinds)
         bad = set(self.kinds) - set(TEXTURE_KINDS)
         if bad or not self.kinds:
@@ -258,8 +271,15 @@ class BackgroundTexture(PixelShift):
         return torch.from_numpy(np.ascontiguousarray(array.transpose(2, 0, 1))).float()  # [3, h, w]
 
     def _new_episode(self, rng: np.random.Generator) -> None:
+        if self.texture_seed is not None:  # one texture for every episode
+            if self._texture_seed != [self.texture_seed, self.salt]:
+                self._texture_seed, self._texture = [self.texture_seed, self.salt], None
+            return
         self._texture_seed = [int(x) for x in rng.integers(0, 2**63, size=2)]
         self._texture = None  # generated at the frame size on first use
+
+    def _repr_extra(self) -> dict:
+        return {} if self.texture_seed is None else {"texture_seed": self.texture_seed}
 
     def _make_texture(self, height: int, width: int) -> torch.Tensor:
         rng = np.random.default_rng(self._texture_seed)

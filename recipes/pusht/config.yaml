@@ -74,7 +74,7 @@ train:
 eval:
   n_episodes: 50           # evaluation seeds first_seed .. first_seed + n - 1
   first_seed: 0
-  domains: [original]      # original | texture | light | color
+  domains: [original]      # original | texture | light | color | texture@<k> (one texture kept in every episode)
   n_action_steps: 8
   max_steps: 300
   num_envs: 10             # envs stepped together (one batched policy call)

@@ -86,6 +86,14 @@ class TestSpecs:
         with pytest.raises(ValueError):
             make_contact_env(render=False, **kwargs)
 
+    def test_non_finite_action_raises(self):
+        env = make_contact_env(render=False)
+        td = env.reset()
+        action = torch.zeros(env.action_spec.shape)
+        action[0] = float("nan")
+        with pytest.raises(ValueError, match="finite"):
+            env.step(td.set("action", action))
+
     @pytest.mark.parametrize("bad", [dict(tilt_deg=45.0), dict(friction=0.0), dict(mass_scale=-1.0)])
     def test_bad_shift_values_raise(self, bad):
         with pytest.raises(ValueError):

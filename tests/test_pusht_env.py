@@ -64,6 +64,12 @@ class TestSpecs:
         with pytest.raises(ValueError, match="unknown shift"):
             make_pusht_env(shift="fog")
 
+    def test_non_finite_action_raises(self):
+        env = make_pusht_env(image_size=16, seed=0)
+        td = env.reset()
+        with pytest.raises(ValueError, match="finite"):
+            env.step(td.set("action", torch.tensor([float("nan"), 100.0])))
+
 
 class TestBlockAngle:
     def test_cos_sin_codes_the_same_angle_without_turns(self):

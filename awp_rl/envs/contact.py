@@ -259,6 +259,8 @@ class ContactWipeEnv(EnvBase):
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         m, d = self.model, self.data
         action = tensordict["action"].detach().cpu().numpy().astype(np.float64)
+        if not np.isfinite(action).all():  # np.clip keeps NaN: MuJoCo would integrate it
+            raise ValueError(f"contact action must be finite, got {action.tolist()}")
         d.ctrl[:] = np.clip(action, ACTION_LOW, ACTION_HIGH)
         normal = 0.0
         for _ in range(self._substeps):

@@ -365,6 +365,8 @@ class PushTEnv(EnvBase):
         action = tensordict.get("action").detach().to("cpu", torch.float64).numpy()
         if action.shape != (2,):
             raise ValueError(f"PushT action must have shape (2,), got {tuple(action.shape)}")
+        if not np.isfinite(action).all():  # pymunk would carry NaN into the state and the renderer
+            raise ValueError(f"PushT action must be finite, got {action.tolist()}")
         obs, reward, terminated, _, info = self.gym_env.step(action)
         pixels = obs if "pixels" in self.obs_keys else None
         out = self._observation(pixels, float(info["coverage"]))

@@ -86,7 +86,9 @@ eval:
   adaol:                   # the AWP(ol) row: paper protocol (first half of the seeds adapt, the rest frozen)
     enabled: false
     adapt_fraction: 0.5
-    hook: {lr: 1.0e-4, updates_per_sample: 2, lora: {rank: 16, layers: 4}}   # paper: lr 5e-7 at 2B; layers capped at the depth
+    # AdaOLHook arguments. paper: lr 5e-7 at 2B; layers capped at a stream's depth; max_relative_norm bounds
+    # every adapter's ||s·B·A|| / ||W|| (null: no bound); lora.streams: adapt only these (null: every stream, the paper's)
+    hook: {lr: 1.0e-4, updates_per_sample: 2, max_relative_norm: 0.1, lora: {rank: 16, layers: 4, streams: null}}
 
 baselines:
   diffusion_actor:         # torchrl DiffusionActor (DDPM MLP) on low-dim state: the external reference row

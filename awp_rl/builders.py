@@ -516,13 +516,13 @@ def make_domains(cfg: Any, domains=None) -> dict[str, Callable]:
     if isinstance(domains, str):
         domains = [domains]
     if task == "pusht":
-        from awp_rl.envs.pusht import shift_kind
+        from awp_rl.envs.pusht import parse_shift
 
         bad = []
         for d in domains:
             try:
                 if d != "original":
-                    shift_kind(d)
+                    parse_shift(d)
             except ValueError:
                 bad.append(d)
         if bad:

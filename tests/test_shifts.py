@@ -189,9 +189,9 @@ class TestTimeVariation:
         assert not torch.equal(d0[:, m0 & m1], d1[:, m0 & m1])  # the default still draws per episode
 
     def test_texture_seed_names(self):
-        from awp_rl.envs.pusht import make_shift, shift_kind
+        from awp_rl.envs.pusht import make_shift, parse_shift
 
-        assert shift_kind("texture@0") == "texture"
+        assert parse_shift("texture@0") == ("texture", 0) and parse_shift("color") == ("color", None)
         assert make_shift("texture@12").texture_seed == 12
         assert make_shift("texture").texture_seed is None
         assert "texture_seed=12" in repr(make_shift("texture@12"))

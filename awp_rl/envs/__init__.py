@@ -5,7 +5,7 @@ from importlib import import_module
 
 _EXPORTS = {
     "make_pusht_env": "pusht", "PushTEnv": "pusht", "get_sim_state": "pusht", "set_sim_state": "pusht",
-    "make_shift": "pusht", "shift_kind": "pusht", "BackgroundTexture": "shifts", "RandomLighting": "shifts", "RandomColor": "shifts",
+    "make_shift": "pusht", "parse_shift": "pusht", "BackgroundTexture": "shifts", "RandomLighting": "shifts", "RandomColor": "shifts",
     "PixelShift": "shifts", "make_texture": "textures", "TEXTURE_KINDS": "textures",
     "PushTExpert": "pusht_expert", "run_expert_episode": "pusht_expert", "DEMO_SEED_OFFSET": "pusht_expert",
     "make_contact_env": "contact", "ContactWipeEnv": "contact", "ContactShift": "contact",

@@ -65,7 +65,7 @@ __all__ = [
     "LayerRenderer",
     "SHIFTS",
     "make_shift",
-    "shift_kind",
+    "parse_shift",
 ]
 
 OBS_KEYS = ("pixels", "state", "block_pose")
@@ -389,18 +389,18 @@ SHIFTS = ("color", "texture", "light")
 background colour, texture only swaps the background term, lighting acts on the finished frame."""
 
 
-def shift_kind(name: str) -> str:
-    """The shift of a name: ``"texture@3"`` (one texture, drawn from seed 3, kept in every episode)
-    is a ``"texture"``; the names of :data:`SHIFTS` are themselves.
+def parse_shift(name: str) -> tuple[str, int | None]:
+    """A shift name's kind and texture seed: ``"texture@3"`` (one texture, drawn from seed 3, kept in
+    every episode) is ``("texture", 3)``; the names of :data:`SHIFTS` are ``(name, None)``.
 
-    >>> shift_kind("texture@3"), shift_kind("light")
-    ('texture', 'light')
+    >>> parse_shift("texture@3"), parse_shift("light")
+    (('texture', 3), ('light', None))
     """
     kind, sep, arg = str(name).partition("@")
     if kind not in SHIFTS or (sep and (kind != "texture" or not arg.isdigit())):
         raise ValueError(f"unknown shift {name!r}; expected one of {SHIFTS}, 'texture@<k>' "
                          "(k a non-negative int: one texture kept in every episode) or None")
-    return kind
+    return kind, int(arg) if sep else None
 
 
 def make_shift(name: str, strength: float = 1.0, seed: int | None = None) -> Transform:
@@ -414,12 +414,10 @@ def make_shift(name: str, strength: float = 1.0, seed: int | None = None) -> Tra
     """
     from awp_rl.envs import shifts
 
-    kind = shift_kind(name)
-    if kind == "texture" and "@" in name:
-        return shifts.BackgroundTexture(strength=strength, seed=seed, texture_seed=int(name.partition("@")[2]))
-    classes = {"texture": shifts.BackgroundTexture, "light": shifts.RandomLighting,
-               "color": shifts.RandomColor}
-    return classes[kind](strength=strength, seed=seed)
+    kind, texture_seed = parse_shift(name)
+    if kind == "texture":
+        return shifts.BackgroundTexture(strength=strength, seed=seed, texture_seed=texture_seed)
+    return {"light": shifts.RandomLighting, "color": shifts.RandomColor}[kind](strength=strength, seed=seed)
 
 
 def make_pusht_env(
@@ -459,10 +457,10 @@ def make_pusht_env(
     if int(max_steps) < 1:
         raise ValueError(f"max_steps must be >= 1, got {max_steps!r}")
     names = () if shift is None else (shift,) if isinstance(shift, str) else tuple(shift)
-    kinds = [shift_kind(name) for name in names]
-    if len(set(kinds)) != len(kinds):
+    kinds = {name: parse_shift(name)[0] for name in names}
+    if len(set(kinds.values())) != len(names):
         raise ValueError(f"shift={shift!r} names the same shift twice")
-    names = tuple(sorted(names, key=lambda name: SHIFTS.index(shift_kind(name))))
+    names = tuple(sorted(names, key=lambda name: SHIFTS.index(kinds[name])))
     obs_keys = tuple(obs_keys)
     if names and "pixels" not in obs_keys:
         raise ValueError(f"shift={shift!r} needs 'pixels' in obs_keys, got {obs_keys}")

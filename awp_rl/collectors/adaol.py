@@ -100,7 +100,10 @@ class AdaOLHook(TrainerHookBase):
         optimizer: ``"adam"`` (default) or ``"sgd"``; betas etc. through ``optimizer_kwargs``.
         max_grad_norm: gradient clipping (``None``: off).
         outlier_k, outlier_window, outlier_warmup: the outlier rule on the recent finite losses.
-        max_relative_norm: bound of ``‖s·B·A‖_F / ‖W‖_F`` per adapted weight (``None``: off).
+        max_relative_norm: bound of ``‖s·B·A‖_F / ‖W‖_F`` per adapted weight (``None``: off). It binds
+            in practice: on PushT's texture shifts 0.1 holds the adapters at the bound and the world
+            model does not adapt; without it, it adapts and the policy degraded
+            (``recipes/pusht/README.md``, "A persistent texture").
         restore_prob: stochastic restore probability per element and update (0: off).
         loss_kwargs: extra keyword arguments of :class:`~awp_rl.objectives.AWPLoss` (weights, time sampling).
         seed: seeds the hook's generator (loss noise, imagination noise, restores).

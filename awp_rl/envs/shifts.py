@@ -255,7 +255,8 @@ class BackgroundTexture(PixelShift):
             self._images = [self._load(t) for t in textures]
             if not self._images:
                 raise ValueError("textures list is empty")
-        self._texture_seed: list[int] | None = None
+        # a persistent texture's seed is fixed here; otherwise each episode draws one
+        self._texture_seed: list[int] | None = None if texture_seed is None else [int(texture_seed), self.salt]
         self._texture: torch.Tensor | None = None  # float32 [3, H, W] for the current episode
 
     @staticmethod
@@ -271,9 +272,7 @@ class BackgroundTexture(PixelShift):
         return torch.from_numpy(np.ascontiguousarray(array.transpose(2, 0, 1))).float()  # [3, h, w]
 
     def _new_episode(self, rng: np.random.Generator) -> None:
-        if self.texture_seed is not None:  # one texture for every episode
-            if self._texture_seed != [self.texture_seed, self.salt]:
-                self._texture_seed, self._texture = [self.texture_seed, self.salt], None
+        if self.texture_seed is not None:  # one texture for every episode: keep it
             return
         self._texture_seed = [int(x) for x in rng.integers(0, 2**63, size=2)]
         self._texture = None  # generated at the frame size on first use

@@ -320,6 +320,31 @@ class TestWithoutExtra:
 
 @needs_cosmos
 class TestWanVAETokenizer:
+    @pytest.mark.parametrize("future_frames", [2, 4, 5])
+    def test_policy_imagines_as_many_future_latents_as_training_encodes(self, future_frames):
+        """Mode II sampling makes the latent frames the tokenizer encodes from ``future_frames`` real
+        frames (its temporal padding: 2 and 4 frames give 2 latents, not the truncating 1), so the
+        imagination and the AdaOL discrepancy compare like with like."""
+        from tensordict import TensorDict
+
+        from awp_rl.modules import AdaWorldPolicy
+        from awp_rl.modules.config import Horizons
+
+        torch.manual_seed(0)
+        tok = WanVAETokenizer(config=TINY_VAE)
+        h = Horizons(history=1, horizon=8, future_frames=future_frames, frame_stride=1)
+        policy = AdaWorldPolicy.from_preset("tiny", tokenizer=tok, horizons=h, num_steps=1)
+        g = torch.Generator().manual_seed(0)
+        td = TensorDict({"pixels": torch.randint(0, 256, (1, 1, 3, 16, 16), dtype=torch.uint8, generator=g),
+                         ("next", "pixels"): torch.randint(0, 256, (1, future_frames, 3, 16, 16), dtype=torch.uint8,
+                                                           generator=g),
+                         "state": torch.randn(1, 1, 2), "action": torch.randn(1, 8, 2)}, batch_size=[1])
+        with torch.no_grad():
+            real = policy.encode(td, future=True)
+            imagined = policy.imagine(td.clone())["next", "latents_imagined"]
+        assert real.shape[2] == tok.latent_frames(future_frames) == 2
+        assert imagined.shape == real.shape
+
     def test_encode_decode_shapes_and_normalisation(self):
         torch.manual_seed(0)
         tok = WanVAETokenizer(config=TINY_VAE)

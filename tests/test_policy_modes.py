@@ -268,3 +268,45 @@ def test_fusions_build_different_models():
     assert len(concat.net("world_model").blocks) == preset("tiny").world_model.depth
     with pytest.raises(ValueError, match="unknown fusion 'sum'"):
         _make_policy(fusion="sum", randomise=False)
+
+
+def test_cross_attention_targets_meet_only_through_known_tokens():
+    """Under cross_attention another stream's targets reach a stream's targets from the second layer on,
+    through the known tokens (which attend to their own stream's targets); with known_attends_known they
+    never do: perturbing only the world model's future latents leaves the force velocities unchanged."""
+    for known_only, reaches in ((False, True), (True, False)):
+        policy = _make_policy(fusion="cross_attention")
+        policy.known_attends_known = known_only
+        p = policy.prepare(_make_td(), action=True)
+        flow = policy.flow(p, "imagine")
+        t = torch.full((B,), 0.5)
+        x, m = flow["world_model"]
+        moved = x.clone()
+        moved[:, :, ~m[0, 0].bool()] += 3.0  # the world model's targets only
+        with torch.no_grad():
+            v = policy.velocity(flow, t, p.state)["force"]
+            w = policy.velocity({**flow, "world_model": (moved, m)}, t, p.state)["force"]
+        assert _differs(v, w, tol=1e-6) == reaches, known_only
+
+
+def test_float64_policy_samples_in_float64():
+    """A float64 model reads float64 (the tokenizer's float32 latents and the sampling targets are cast)."""
+    policy = _make_policy().double()
+    td = _make_td()
+    assert policy.act(td.clone(), generator=_gen())["action"].dtype == torch.float64
+    assert policy.imagine(td.clone(), generator=_gen())["next", "latents_imagined"].dtype == torch.float64
+
+
+def test_zero_sampling_steps_and_bad_padding_flags_are_refused():
+    """``num_steps=0`` is refused, not read as "the default"; padding flags of the wrong shape are named."""
+    policy = _make_policy(force=False)
+    with pytest.raises(ValueError, match="num_steps"):
+        policy.act(_make_td(), num_steps=0)
+    for bad in (torch.zeros(B, dtype=torch.bool), torch.zeros(B, 3, dtype=torch.bool)):
+        td = _make_td()
+        td["action_is_pad"] = bad
+        with pytest.raises(ValueError, match="action_is_pad.*T_a >= 8"):
+            policy.prepare(td, action=True)
+    td = _make_td()
+    td["action_is_pad"] = torch.zeros(B, 8, dtype=torch.bool)
+    assert policy.prepare(td, action=True).action_is_pad.shape == (B, 8)

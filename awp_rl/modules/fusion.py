@@ -5,8 +5,12 @@
   and each stream takes its slice back to its own output projection, cross-attention and MLP.
 - ``cross_attention``: each stream attends to its own tokens and, across streams, only to the other
   streams' known (condition) tokens: conditioning flows into every stream (history into the action
-  chunk in mode I, the given action into the imagined future in mode II), but the streams' targets
-  are generated without seeing each other -- no joint attention over the generated tokens.
+  chunk in mode I, the given action into the imagined future in mode II), and no attention runs
+  jointly over the generated tokens. Within a layer a stream's targets do not see another stream's;
+  across layers they still do, through the known tokens, which attend to their own stream's targets
+  (a world-model target reaches a force target from the second layer on). With ``known_only`` (the
+  policy's ``known_attends_known``) the known tokens see only known tokens, and the streams' targets
+  are generated fully apart (``tests/test_policy_modes.py`` checks both).
 - ``concat``: all tokens share ONE set of blocks (the primary stream's): features are forced into a
   shared space; the other streams keep only their embedders and final layers.
 

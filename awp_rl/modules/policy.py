@@ -347,7 +347,7 @@ class AdaWorldPolicy(TensorDictModuleBase):
             shapes[key] = tuple(frames.shape[-2:])
         if len(set(shapes.values())) > 1:
             raise ValueError(f"all views must have the same image size, got {shapes}")
-        return torch.stack(lat, dim=1)
+        return torch.stack(lat, dim=1).to(self._dtype())
 
     def _device(self) -> torch.device:
         return next(self.parameters()).device
@@ -393,7 +393,11 @@ class AdaWorldPolicy(TensorDictModuleBase):
             adim = self.net("action").cfg.in_channels if self.has("action") else None
             p.action = self._norm("action", self._seq(td, k.action, h.horizon, adim, "action chunk", b)).to(dev)
             pad = td.get(k.action_is_pad, None)
-            p.action_is_pad = (pad.reshape(b, -1)[:, : h.horizon].bool().to(dev) if pad is not None
+            if pad is not None:
+                if pad.numel() % max(b, 1) or pad.numel() // max(b, 1) < h.horizon:
+                    raise _shape_error(k.action_is_pad, pad.shape, f"[B, T_a] with B = {b}, T_a >= {h.horizon} (padding flags)")
+                pad = pad.reshape(b, -1)
+            p.action_is_pad = (pad[:, : h.horizon].bool().to(dev) if pad is not None
                                else torch.zeros(b, h.horizon, dtype=torch.bool, device=dev))
         return p
 
@@ -421,13 +425,13 @@ class AdaWorldPolicy(TensorDictModuleBase):
                 flow["world_model"] = (hist, ones)
             else:
                 fut = p.future_latents if p.future_latents is not None else torch.zeros(
-                    hist.shape[0], hist.shape[1], self._future_latent_frames(hist), *hist.shape[3:], device=dev)
+                    hist.shape[0], hist.shape[1], self._future_latent_frames(), *hist.shape[3:], device=dev, dtype=hist.dtype)
                 mask = torch.cat([ones, torch.zeros(fut.shape[:3], device=dev)], dim=2)
                 flow["world_model"] = (torch.cat([hist, fut.to(hist.dtype)], dim=2), mask)
         if self.has("action"):
             a_dim = self.net("action").cfg.in_channels
             if mode == "act":  # targets: the demonstrated chunk when given (training), else zeros (sampling)
-                x = p.action if p.action is not None else torch.zeros(b, h.horizon, a_dim, device=dev)
+                x = p.action if p.action is not None else torch.zeros(b, h.horizon, a_dim, device=dev, dtype=self._dtype())
                 flow["action"] = (x, torch.zeros(b, h.horizon, device=dev))
             else:
                 if p.action is None:
@@ -439,13 +443,18 @@ class AdaWorldPolicy(TensorDictModuleBase):
             if mode == "act":
                 flow["force"] = (hist, ones)
             else:
-                fut = p.future_force if p.future_force is not None else torch.zeros(b, h.horizon, hist.shape[2], device=dev)
+                fut = p.future_force if p.future_force is not None else torch.zeros(
+                    b, h.horizon, hist.shape[2], device=dev, dtype=hist.dtype)
                 flow["force"] = (torch.cat([hist, fut], dim=1), torch.cat([ones, torch.zeros(fut.shape[:2], device=dev)], dim=1))
         return flow
 
-    def _future_latent_frames(self, hist: torch.Tensor) -> int:
-        t_tok = getattr(self.tokenizer, "temporal_factor", 1)
+    def _future_latent_frames(self) -> int:
+        """Latent frames the tokenizer makes of the ``future_frames`` real frames (what training encodes)."""
         f = self.horizons.future_frames
+        latent_frames = getattr(self.tokenizer, "latent_frames", None)
+        if callable(latent_frames):  # e.g. the Wan VAE: its temporal padding decides the count
+            return int(latent_frames(f))
+        t_tok = getattr(self.tokenizer, "temporal_factor", 1)
         return f if t_tok == 1 else 1 + (f - 1) // t_tok
 
     # -- the joint network ---------------------------------------------------------------------
@@ -504,7 +513,7 @@ class AdaWorldPolicy(TensorDictModuleBase):
         With ``known_attends_known`` the known tokens' keys/values are computed once and reused by
         every Euler step (they depend neither on the targets nor on t); the result equals the
         uncached masked model."""
-        steps = num_steps or self.num_steps
+        steps = self.num_steps if num_steps is None else num_steps
         if self.known_attends_known and _uniform_masks(flow):
             return euler_sample(self._cached_velocity(flow, state, text), flow, steps, generator)
         return euler_sample(lambda f, t: self.velocity(f, t, state, text), flow, steps, generator)
@@ -603,7 +612,8 @@ class AdaWorldPolicy(TensorDictModuleBase):
             return lambda f, t: self.velocity(f, t, state, text)
         known_sts = [select_groups(sts[i], known_idx[i]) for i in with_known]
         # stream index of every token (0 = primary) for the cross-attention rule
-        k_own = torch.cat([torch.full((st.tokens.shape[1],), i) for i, st in zip(with_known, known_sts)])
+        k_own = torch.cat([torch.full((st.tokens.shape[1],), i, device=st.tokens.device)
+                           for i, st in zip(with_known, known_sts)])
         cache = self._known_blocks([block_lists[i] for i in with_known], known_sts,
                                    owner_mask(k_own, k_own, fusion, torch.ones_like(k_own)), return_kv=True)[1]
 
@@ -613,7 +623,7 @@ class AdaWorldPolicy(TensorDictModuleBase):
             # only the streams with targets are embedded and decoded; a known-only stream's velocity is unused
             names_t, sts_t, own_t, _ = self._tokens({n: f[n] for n in active_names}, t, state, text)
             tgt = [select_groups(st, target_idx[i]) for i, st in zip(active, sts_t)]
-            q_own = torch.cat([torch.full((s.tokens.shape[1],), i) for i, s in zip(active, tgt)])
+            q_own = torch.cat([torch.full((s.tokens.shape[1],), i, device=s.tokens.device) for i, s in zip(active, tgt)])
             mask = owner_mask(q_own, torch.cat([k_own, q_own]), fusion,
                               torch.cat([torch.ones_like(k_own), torch.zeros_like(q_own)]))
             outs_t = self._step_blocks([block_lists[i] for i in active], tgt, mask, past_kv=cache)

@@ -13,7 +13,9 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
+import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -112,3 +114,34 @@ def test_state_probe_smoke(tmp_path):
     proc = subprocess.run([sys.executable, script, str(tmp_path / "cos_sin" / "demos"), "--angle", "radians", *quick],
                           capture_output=True, text=True, timeout=120, env=dict(os.environ, PYTHONPATH=str(ROOT)))
     assert proc.returncode != 0 and "env.block_angle=radians" in proc.stderr
+    proc = subprocess.run([sys.executable, script, str(tmp_path / "cos_sin" / "demos"), "--actions", "relative",
+                           "--history", "2", *quick],
+                          capture_output=True, text=True, timeout=120, env=dict(os.environ, PYTHONPATH=str(ROOT)))
+    assert proc.returncode == 0 and "(actions relative, history 2)" in proc.stdout, proc.stderr[-2000:]
+
+
+def test_state_probe_windows_code_relative_actions_and_history(tmp_path):
+    """The probe's relative action code inverts exactly, its targets span [-1, 1], and the history input
+    holds the previous state (the first one repeated at an episode's start)."""
+    import importlib.util
+
+    from awp_rl.builders import make_dataset
+
+    spec = importlib.util.spec_from_file_location("state_probe", ROOT / "recipes" / "pusht" / "state_probe.py")
+    probe = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(probe)
+    env = {"name": "pusht", "image_size": 16, "max_steps": 8, "obs_keys": ["state"], "block_pose_in_state": True}
+    storage = make_dataset({"output_dir": str(tmp_path), "data": {"n_episodes": 2}, "env": env,
+                            "model": {"horizons": {"history": 1}}}, progress=False)
+    obs, chunks, code = probe.windows(storage, 4, "cos_sin", "relative", history=2)
+    assert obs.shape == (16, 12) and chunks.shape == (16, 8)
+    assert torch.allclose(chunks.amin(0).view(-1, 2).amin(0), torch.tensor([-1.0, -1.0]))
+    assert torch.allclose(chunks.amax(0).view(-1, 2).amax(0), torch.tensor([1.0, 1.0]))
+    td = storage[:]
+    state, action = td["state"].double().numpy(), td["action"].double().numpy()
+    assert torch.equal(obs[0, :6], obs[0, 6:]) and torch.equal(obs[8, :6], obs[8, 6:])  # episode starts
+    assert torch.equal(obs[1, 6:], obs[0, :6]) and not torch.equal(obs[1, 6:], obs[1, :6])
+    decoded = code.decode(chunks.double().numpy(), state[:, :2])
+    assert np.allclose(decoded[:, 0], action, atol=1e-3)  # the chunk's first target is the step's action
+    absolute = probe.windows(storage, 4, "cos_sin")[1]
+    assert torch.allclose(absolute[:, :2], torch.tensor(action / 256 - 1, dtype=torch.float32))

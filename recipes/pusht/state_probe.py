@@ -66,8 +66,36 @@ class FlowMLP(nn.Module):
         return x
 
 
-def windows(storage, horizon: int, angle: str) -> tuple[torch.Tensor, torch.Tensor]:
-    """Inputs [N, 6] and action chunks [N, horizon * 2] in [-1, 1] (the episode's last action repeated)."""
+class ActionCode:
+    """Action chunks [N, horizon, 2] <-> the flow's targets [N, horizon * 2] in [-1, 1].
+
+    ``absolute``: the env's target positions scaled from the workspace. ``relative``: each target
+    minus the agent position at the chunk's first step, min-max scaled over the demonstrations."""
+
+    def __init__(self, kind: str, chunks: np.ndarray, agent: np.ndarray):
+        self.kind = kind
+        if kind == "relative":
+            offsets = (chunks - agent[:, None]).reshape(-1, 2)
+            self.low, self.high = offsets.min(0), offsets.max(0)
+
+    def encode(self, chunks: np.ndarray, agent: np.ndarray) -> np.ndarray:
+        if self.kind == "absolute":
+            y = chunks / (WORKSPACE / 2) - 1
+        else:
+            y = 2 * (chunks - agent[:, None] - self.low) / (self.high - self.low) - 1
+        return y.reshape(len(chunks), -1)
+
+    def decode(self, y: np.ndarray, agent: np.ndarray) -> np.ndarray:
+        y = y.reshape(len(y), -1, 2)
+        if self.kind == "absolute":
+            return (y + 1) * (WORKSPACE / 2)
+        return (y + 1) / 2 * (self.high - self.low) + self.low + agent[:, None]
+
+
+def windows(storage, horizon: int, angle: str, actions: str = "absolute",
+            history: int = 1) -> tuple[torch.Tensor, torch.Tensor, ActionCode]:
+    """Inputs [N, 6 * history] (the current state first, then the previous ones, repeated at an episode's
+    start), action chunks [N, horizon * 2] in [-1, 1] (the episode's last action repeated) and their code."""
     td = storage[:]
     state, action, episode = td["state"].numpy().astype(np.float64), td["action"].numpy(), td["episode"].numpy()
     if state.ndim != 2 or state.shape[1] not in (5, 6):
@@ -75,26 +103,34 @@ def windows(storage, horizon: int, angle: str) -> tuple[torch.Tensor, torch.Tens
     starts = np.r_[0, np.flatnonzero(np.diff(episode)) + 1]
     ends = np.r_[starts[1:], len(episode)]
     idx = np.concatenate([np.minimum(np.arange(s, e)[:, None] + np.arange(horizon), e - 1) for s, e in zip(starts, ends)])
-    chunks = action[idx].reshape(len(idx), -1) / (WORKSPACE / 2) - 1
-    return torch.tensor(features(state, angle), dtype=torch.float32), torch.tensor(chunks, dtype=torch.float32)
+    past = np.concatenate([np.maximum(np.arange(s, e)[:, None] - np.arange(history), s) for s, e in zip(starts, ends)])
+    inputs = np.concatenate([features(state[past[:, j]], angle) for j in range(history)], 1)
+    chunks = action[idx].astype(np.float64)
+    code = ActionCode(actions, chunks, state[:, :2])
+    return (torch.tensor(inputs, dtype=torch.float32), torch.tensor(code.encode(chunks, state[:, :2]), dtype=torch.float32),
+            code)
 
 
 def evaluate(model: FlowMLP, angle: str, seeds: range, horizon: int, n_action: int, steps: int,
-             max_steps: int) -> list[float]:
+             max_steps: int, code: ActionCode | None = None, history: int = 1) -> list[float]:
     """Per-seed maximum reward on gym-pusht's state env (the recipe's evaluation seeds and score)."""
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         from gym_pusht.envs.pusht import PushTEnv
+    code = code if code is not None else ActionCode("absolute", np.zeros((1, 1, 2)), np.zeros((1, 2)))
     generator, scores = torch.Generator().manual_seed(0), []
     for seed in seeds:
         env = PushTEnv(obs_type="state")
         obs, _ = env.reset(seed=seed)
         best, t, done = 0.0, 0, False
+        past = [np.asarray(obs, dtype=np.float64)] * history  # newest first, as in training
         while not done:
-            x = torch.tensor(features(np.asarray(obs, dtype=np.float64)[None], angle), dtype=torch.float32)
-            chunk = (model.sample(x, steps, generator)[0].numpy().reshape(horizon, 2) + 1) * (WORKSPACE / 2)
+            x = torch.tensor(np.concatenate([features(s[None], angle) for s in past], 1), dtype=torch.float32)
+            y = model.sample(x, steps, generator).numpy()
+            chunk = code.decode(y, past[0][None, :2])[0]
             for action in chunk[:n_action]:
                 obs, reward, terminated, truncated, _ = env.step(action)
+                past = [np.asarray(obs, dtype=np.float64)] + past[:-1]
                 best, t = max(best, float(reward)), t + 1
                 if terminated or truncated or t >= max_steps:
                     done = True
@@ -112,6 +148,9 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--batch", type=int, default=256)
     parser.add_argument("--lr", type=float, default=1e-3)
     parser.add_argument("--horizon", type=int, default=16)
+    parser.add_argument("--actions", choices=("absolute", "relative"), default="absolute",
+                        help="chunk targets as env positions, or relative to the agent at the chunk's start")
+    parser.add_argument("--history", type=int, default=1, help="states in the input (the current and the previous ones)")
     parser.add_argument("--n-action", type=int, default=8)
     parser.add_argument("--sampling-steps", type=int, default=10)
     parser.add_argument("--seeds", type=int, default=50, help="evaluation seeds first_seed .. first_seed + n - 1")
@@ -119,7 +158,7 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--max-steps", type=int, default=300)
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
-    for name in ("steps", "batch", "horizon", "n_action", "sampling_steps", "seeds", "max_steps"):
+    for name in ("steps", "batch", "horizon", "history", "n_action", "sampling_steps", "seeds", "max_steps"):
         if getattr(args, name) < 1:
             raise SystemExit(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
     if args.n_action > args.horizon:
@@ -129,7 +168,8 @@ def main(argv: list[str] | None = None) -> dict:
 
     torch.manual_seed(args.seed)
     torch.set_num_threads(1)
-    obs, chunks = windows(load_demonstrations(args.demos, in_memory=True), args.horizon, args.angle)
+    obs, chunks, code = windows(load_demonstrations(args.demos, in_memory=True), args.horizon, args.angle,
+                                args.actions, args.history)
     model = FlowMLP(obs.shape[1], chunks.shape[1])
     optimizer = torch.optim.AdamW(model.parameters(), lr=args.lr)
     ema = [p.detach().clone() for p in model.parameters()]
@@ -150,12 +190,13 @@ def main(argv: list[str] | None = None) -> dict:
             p.copy_(e)
     train_s = time.perf_counter() - t0
     scores = evaluate(model, args.angle, range(args.first_seed, args.first_seed + args.seeds), args.horizon,
-                      args.n_action, args.sampling_steps, args.max_steps)
-    out = {"angle": args.angle, "windows": len(obs), "samples": args.steps * args.batch, "train_s": train_s,
+                      args.n_action, args.sampling_steps, args.max_steps, code, args.history)
+    out = {"angle": args.angle, "actions": args.actions, "history": args.history, "windows": len(obs), "samples": args.steps * args.batch, "train_s": train_s,
            "final_loss": loss.item(), "score": float(np.mean(scores)),
            "score_sem": float(np.std(scores, ddof=1) / math.sqrt(len(scores))) if len(scores) > 1 else 0.0}
     print(f"angle {out['angle']}: {out['windows']} windows, {out['samples']} samples in {train_s:.0f} s, "
-          f"loss {out['final_loss']:.4f}; score {out['score']:.3f} ± {out['score_sem']:.3f} on {len(scores)} seeds")
+          f"loss {out['final_loss']:.4f}; score {out['score']:.3f} ± {out['score_sem']:.3f} on {len(scores)} seeds "
+          f"(actions {args.actions}, history {args.history})")
     return out
 
 

@@ -533,3 +533,82 @@ def test_add_init_tracker_on_an_env_with_a_single_transform():
     assert add_init_tracker(env) is env and isinstance(env.transform, InitTracker)
     other = add_init_tracker(TransformedEnv(SquareWorld("A"), StepCounter(5)))
     assert "is_init" in other.reset().keys()
+
+
+@pytest.mark.parametrize("bad", [{"buffer": {"capacity": 8}}, {"loss_kwargs": {"time_sampling": "bogus"}},
+                                 {"optimizer_kwargs": {"bogus": 1.0}}])
+def test_bad_hook_arguments_leave_the_policy_unchanged(bad):
+    """A hook that fails to build removes the adapters it added (state dict, flags), and a retry works."""
+    from awp_rl.modules.lora import has_lora
+
+    policy = _square_policy()
+    state = {k: v.clone() for k, v in policy.state_dict().items()}
+    flags = {n: p.requires_grad for n, p in policy.named_parameters()}
+    with pytest.raises((ValueError, TypeError)):
+        _hook(policy, **bad)
+    assert not has_lora(policy) and {n: p.requires_grad for n, p in policy.named_parameters()} == flags
+    now = policy.state_dict()
+    assert now.keys() == state.keys() and all(torch.equal(now[k], state[k]) for k in now)
+    assert _hook(policy).counters["samples"] == 0
+
+
+def test_resume_continues_record_numbers_and_measurement_cadence():
+    """After load_state_dict the records, logger steps and every-2nd measurements go on where they were."""
+    policy = _square_policy()
+    twin = copy.deepcopy(policy)
+    logs = _Recorder(), _Recorder()
+    hook = _hook(policy, log_interval=2, logger=logs[0])
+    hook.observe(_stream(seeds=(9,))[0])
+    resumed = _hook(twin, log_interval=2, logger=logs[1])
+    resumed.load_state_dict(copy.deepcopy(hook.state_dict()))
+    done = len(hook.history)
+    roll = _stream(seeds=(10,))[0]
+    hook.observe(roll), resumed.observe(roll)
+    assert [r["sample"] for r in resumed.history] == [r["sample"] for r in hook.history[done:]]
+    assert [r.get("discrepancy") for r in resumed.history] == [r.get("discrepancy") for r in hook.history[done:]]
+    assert [s for _, _, s in logs[1].scalars] == [s for _, _, s in logs[0].scalars if s > done]
+    assert resumed.counters == hook.counters and resumed.records == hook.records == done + len(resumed.history)
+
+
+def test_background_end_episode_adapts_in_the_policys_mode():
+    """An episode cut by end_episode() only: the shadow learner runs in eval mode like the synchronous hook."""
+    adapters = []
+    for background in (False, True):
+        policy = _square_policy()
+        hook = _hook(policy, lr=1e-2, lora={"rank": 4, "layers": 2, "dropout": 0.5}, background=background)
+        policy.eval()  # dropout off: as run_adaol_protocol acts
+        torch.manual_seed(1)  # LoRA dropout draws from the global RNG (if it is on)
+        hook.observe(square_rollout(seed=3, steps=6, max_steps=40))  # shorter than T_a: nothing queued yet
+        assert hook.end_episode()["updates"] == 2
+        assert not hook.learner.training
+        adapters.append([p.detach().clone() for p in lora_parameters(policy)])
+        hook.close()
+    assert all(torch.equal(a, b) for a, b in zip(*adapters))
+
+
+@pytest.mark.parametrize("key", ["latents", "force"])
+def test_discrepancy_rejects_imagined_and_real_of_different_shapes(monkeypatch, key):
+    """An imagined tensor that would broadcast against the real one is an error naming both shapes."""
+    torch.manual_seed(0)
+    policy = AdaWorldPolicy.from_preset("tiny", tokenizer=PixelPatchTokenizer(4), num_steps=2, with_force=True)
+    hook = _hook(policy, lora={"rank": 4, "layers": 1})
+    g = torch.Generator().manual_seed(1)
+    window = TensorDict({
+        "pixels": torch.randint(0, 256, (1, 2, 3, SIZE, SIZE), dtype=torch.uint8, generator=g),
+        ("next", "pixels"): torch.randint(0, 256, (1, 2, 3, SIZE, SIZE), dtype=torch.uint8, generator=g),
+        "state": torch.randn(1, 2, 2, generator=g), "force": torch.randn(1, 2, 6, generator=g),
+        ("next", "force"): torch.randn(1, 8, 6, generator=g), "action": torch.randn(1, 8, 2, generator=g),
+    }, batch_size=[1])
+    assert set(hook.discrepancy(window)) == {"discrepancy", "force_discrepancy"}
+    imagine, out_key = policy.imagine, getattr(policy.keys, f"imagined_{key}")
+
+    def truncated(td, **kw):  # [1, V, T_f, C, h, w] -> T_f = 1, or [1, T_a, 6] -> T_a = 1: broadcastable
+        td = imagine(td, **kw)
+        value = td.get(out_key)
+        td.set(out_key, value[:, :, :1] if key == "latents" else value[:, :1])
+        return td
+
+    monkeypatch.setattr(policy, "imagine", truncated)
+    shapes = {"latents": r"\(1, 1, 1, 48, 4, 4\).*\(1, 1, 2, 48, 4, 4\)", "force": r"\(1, 1, 6\).*\(1, 8, 6\)"}
+    with pytest.raises(ValueError, match=shapes[key]):
+        hook.discrepancy(window)

@@ -215,3 +215,70 @@ def test_seeded_initialisation_leaves_the_global_rng_alone():
     add_lora(b, rank=4, layers=1, seed=3)
     assert all(torch.equal(p, q) for p, q in zip(lora_parameters(a), lora_parameters(b)))
     assert any(float(p.detach().abs().sum()) > 0 for p in lora_parameters(a))  # lora_A is random, lora_B zero
+
+
+def _snapshot(policy):
+    """Everything a failed load must leave alone: the state dict, the trainable flags, the LoRA spec."""
+    state = {k: v.detach().clone() for k, v in policy.state_dict().items()}
+    return state, {n: p.requires_grad for n, p in policy.named_parameters()}, has_lora(policy)
+
+
+def _assert_unchanged(policy, snapshot):
+    state, flags, lora = snapshot
+    now = policy.state_dict()
+    assert now.keys() == state.keys() and all(torch.equal(now[k], state[k]) for k in now)
+    assert {n: p.requires_grad for n, p in policy.named_parameters()} == flags
+    assert has_lora(policy) == lora
+    if not lora:
+        assert not hasattr(policy.net("world_model"), "peft_config")
+
+
+class TestFailedLoad:
+    def test_spec_mismatch_leaves_a_policy_without_adapters_unchanged(self, tmp_path):
+        """Adapters of 2 blocks into a 1-block policy: the ones the load injected are removed again."""
+        src = _make_policy()
+        add_lora(src, rank=4, layers=2)
+        path = save_adapters(src, tmp_path / "a.pt")
+        dst = _make_policy(depth=1)
+        snapshot = _snapshot(dst)
+        with pytest.raises(ValueError, match="modules"):
+            load_adapters(dst, path)
+        _assert_unchanged(dst, snapshot)
+
+    @pytest.mark.parametrize("with_adapters", [False, True])
+    def test_shape_mismatch_in_a_later_stream_loads_nothing(self, tmp_path, with_adapters):
+        """A wrong shape in the action stream: the world model's (checked first) are not loaded either."""
+        src = _make_policy()
+        add_lora(src, rank=4, layers=1, seed=1)
+        _perturb_lora(src)
+        path = save_adapters(src, tmp_path / "a.pt")
+        payload = torch.load(path, weights_only=True)
+        assert list(payload["adapters"])[0] == "world_model"
+        key = sorted(payload["adapters"]["action"])[0]
+        payload["adapters"]["action"][key] = payload["adapters"]["action"][key][:, :-1].clone()
+        torch.save(payload, tmp_path / "bad.pt")
+        dst = _make_policy()
+        if with_adapters:
+            add_lora(dst, rank=4, layers=1, seed=2)
+        snapshot = _snapshot(dst)
+        with pytest.raises(ValueError, match="shape"):
+            load_adapters(dst, tmp_path / "bad.pt")
+        _assert_unchanged(dst, snapshot)
+
+
+def test_seeded_initialisation_reseeds_no_other_device(monkeypatch):
+    """seed= seeds the CPU generator only (fork_rng(devices=[]) would not restore a reseeded CUDA one)."""
+    policy, calls = _make_policy(), []  # (_make_policy itself calls torch.manual_seed)
+    monkeypatch.setattr(torch.cuda, "manual_seed_all", lambda s: calls.append(s))
+    add_lora(policy, rank=4, layers=1, seed=3)
+    assert calls == []
+
+
+def test_seeded_initialisation_values_are_those_of_torch_manual_seed():
+    """The adapters of seed=s are those drawn after torch.manual_seed(s), as before the CPU-only seeding."""
+    a, b = _make_policy(), _make_policy()
+    add_lora(a, rank=4, layers=1, seed=3)
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(3)
+        add_lora(b, rank=4, layers=1)
+    assert all(torch.equal(p, q) for p, q in zip(lora_parameters(a), lora_parameters(b)))

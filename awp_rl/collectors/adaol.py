@@ -60,7 +60,7 @@ with warnings.catch_warnings():
     from torchrl.trainers import OptimizationStepper, Trainer, TrainerHookBase
 
 from awp_rl.collectors.online import OnlineTransitionBuffer
-from awp_rl.modules.lora import add_lora, has_lora, lora_parameters, lora_spec
+from awp_rl.modules.lora import add_lora, has_lora, lora_parameters, lora_spec, remove_lora
 from awp_rl.modules.policy import AdaWorldPolicy
 from awp_rl.objectives.awp_loss import AWPLoss
 
@@ -152,37 +152,43 @@ class AdaOLHook(TrainerHookBase):
                 raise ValueError(f"AdaOLHook: invalid {name}={locals()[name]!r}")
         self.policy = policy
         self.seed = int(seed)
-        if not has_lora(policy):
+        added = not has_lora(policy)
+        if added:
             add_lora(policy, **{"seed": self.seed, **(lora or {})})  # seeded adapter init: reproducible runs
         elif lora:
             raise ValueError("AdaOLHook: the policy already carries LoRA adapters; do not pass lora=")
-        self.background = bool(background)
-        # the learner: the policy itself, or (background) a shadow sharing its frozen base weights
-        self.learner = _shadow_policy(policy) if self.background else policy
-        self._acting_params = lora_parameters(policy)
-        self._executor: ThreadPoolExecutor | None = None
-        self._job: Future | None = None
-        self.lr = float(lr)
-        self.updates_per_sample = int(updates_per_sample)
-        self.log_interval = int(log_interval)
-        self.discrepancy_steps = discrepancy_steps
-        self.max_grad_norm = max_grad_norm
-        self.outlier_k, self.outlier_warmup = float(outlier_k), int(outlier_warmup)
-        self.outlier_window = int(outlier_window)
-        self.max_relative_norm = max_relative_norm
-        self.restore_prob = float(restore_prob)
-        self.logger = logger
-        self.generator = torch.Generator().manual_seed(self.seed)
-        self.loss = AWPLoss(self.learner, p_action=0.0, generator=self.generator, **(loss_kwargs or {}))
-        self.buffer = OnlineTransitionBuffer.for_policy(self.learner, **(buffer or {}))
-        self.params = lora_parameters(self.learner)
-        self._optimizer_name, self._optimizer_kwargs = optimizer, dict(optimizer_kwargs or {})
-        self.optimizer = self._make_optimizer()
-        self._pretrained = [p.detach().clone() for p in self.params]
-        self._bounds = self._adapter_bounds()
-        self.stepper = AdaOLStepper(self)
-        self.frozen = False
-        self._reset_state()
+        try:  # a bad buffer= / loss_kwargs= / optimizer_kwargs=: remove the adapters added here, re-raise
+            self.background = bool(background)
+            # the learner: the policy itself, or (background) a shadow sharing its frozen base weights
+            self.learner = _shadow_policy(policy) if self.background else policy
+            self._acting_params = lora_parameters(policy)
+            self._executor: ThreadPoolExecutor | None = None
+            self._job: Future | None = None
+            self.lr = float(lr)
+            self.updates_per_sample = int(updates_per_sample)
+            self.log_interval = int(log_interval)
+            self.discrepancy_steps = discrepancy_steps
+            self.max_grad_norm = max_grad_norm
+            self.outlier_k, self.outlier_warmup = float(outlier_k), int(outlier_warmup)
+            self.outlier_window = int(outlier_window)
+            self.max_relative_norm = max_relative_norm
+            self.restore_prob = float(restore_prob)
+            self.logger = logger
+            self.generator = torch.Generator().manual_seed(self.seed)
+            self.loss = AWPLoss(self.learner, p_action=0.0, generator=self.generator, **(loss_kwargs or {}))
+            self.buffer = OnlineTransitionBuffer.for_policy(self.learner, **(buffer or {}))
+            self.params = lora_parameters(self.learner)
+            self._optimizer_name, self._optimizer_kwargs = optimizer, dict(optimizer_kwargs or {})
+            self.optimizer = self._make_optimizer()
+            self._pretrained = [p.detach().clone() for p in self.params]
+            self._bounds = self._adapter_bounds()
+            self.stepper = AdaOLStepper(self)
+            self.frozen = False
+            self._reset_state()
+        except BaseException:
+            if added:
+                remove_lora(policy)
+            raise
 
     # -- set-up ---------------------------------------------------------------------------------
     def _make_optimizer(self) -> torch.optim.Optimizer:
@@ -209,6 +215,7 @@ class AdaOLHook(TrainerHookBase):
         self._losses: deque[float] = deque(maxlen=self.outlier_window)
         self._queue: deque[list] = deque()  # [window, updates left, measured]
         self.history: list[dict[str, Any]] = []  # one record per transition
+        self.records = 0  # transitions recorded so far (saved: numbers records and paces measurements across a resume)
         self._batch_records: list[dict[str, Any]] = []
 
     # -- phases -----------------------------------------------------------------------------------
@@ -263,8 +270,15 @@ class AdaOLHook(TrainerHookBase):
     # -- data in ------------------------------------------------------------------------------
     def ingest(self, batch: TensorDictBase) -> TensorDictBase:
         """``batch_process`` stage: store the steps, queue the transitions that became ready."""
+        self._sync_mode()
         self._enqueue(self.buffer.extend(batch))
         return batch
+
+    def _sync_mode(self) -> None:
+        # a shadow learner measures and updates in the acting policy's train/eval mode, read on the
+        # caller's thread when the work is queued (not in the worker, while the policy acts)
+        if self.learner is not self.policy:
+            self.learner.train(self.policy.training)
 
     def _enqueue(self, windows: list[TensorDictBase]) -> None:
         for window in windows:
@@ -278,6 +292,7 @@ class AdaOLHook(TrainerHookBase):
         adapted on (the per-trial records are complete) and the acting policy up to date.
         """
         self.wait()
+        self._sync_mode()
         self._enqueue(self.buffer.end_episode())
         self._drain()
         self._publish()
@@ -297,11 +312,12 @@ class AdaOLHook(TrainerHookBase):
         return None
 
     def _record_sample(self, window: TensorDictBase) -> None:
-        n = len(self.history)  # transitions recorded before this one
+        n = self.records  # transitions recorded before this one (also before a resume)
         record: dict[str, Any] = {"sample": n + 1, "frozen": self.frozen, "updates": 0, "skips": 0}
         if self.log_interval and n % self.log_interval == 0:
             record.update(self.discrepancy(window))
             self.counters["measurements"] += 1
+        self.records = n + 1
         self.history.append(record)
         self._batch_records.append(record)
         if self.logger is not None:
@@ -323,11 +339,11 @@ class AdaOLHook(TrainerHookBase):
         policy.imagine(work, num_steps=self.discrepancy_steps, generator=self.generator)
         if policy.has("world_model"):
             real = policy.encode(window, future=True)
-            imagined = work.get(policy.keys.imagined_latents).to(real)
+            imagined = _same_shape("latents", work.get(policy.keys.imagined_latents), real).to(real)
             out["discrepancy"] = float((real - imagined).pow(2).mean())
         if policy.has("force"):
             real = window.get(("next", policy.keys.force))[:, : policy.horizons.horizon].float()
-            imagined = work.get(policy.keys.imagined_force).float()
+            imagined = _same_shape("force", work.get(policy.keys.imagined_force), real).to(real)
             out["force_discrepancy"] = float((real - imagined).pow(2).mean())
         return out
 
@@ -419,9 +435,8 @@ class AdaOLHook(TrainerHookBase):
             return self.log_batch(batch)
         self.wait()
         stats = self.log_batch(batch)
-        self.ingest(batch)
+        self.ingest(batch)  # also syncs the learner's train/eval mode
         if self._queue:
-            self.learner.train(self.policy.training)
             if self._executor is None:
                 self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="adaol")
             self._job = self._executor.submit(self._drain)
@@ -453,13 +468,14 @@ class AdaOLHook(TrainerHookBase):
         trainer.register_module(name, self)
 
     def state_dict(self) -> dict[str, Any]:
-        """Adapters, pre-trained adapters, optimiser, counters and the outlier history (not the step buffer)."""
+        """Adapters, pre-trained adapters, optimiser, counters, record count and the outlier history (not the step buffer)."""
         self.wait()
         return {
             "adapters": [p.detach().clone() for p in self.params],
             "pretrained": [p.clone() for p in self._pretrained],
             "optimizer": self.optimizer.state_dict(),
             "counters": dict(self.counters),
+            "records": self.records,
             "losses": list(self._losses),
             "frozen": self.frozen,
             "generator": self.generator.get_state(),
@@ -479,10 +495,20 @@ class AdaOLHook(TrainerHookBase):
         self.optimizer = self._make_optimizer()
         self.optimizer.load_state_dict(state_dict["optimizer"])
         self.counters = {name: int(state_dict["counters"].get(name, 0)) for name in COUNTERS}
+        # older states have no record count: every transition counted was recorded, up to the queue
+        self.records = int(state_dict.get("records", self.counters["samples"]))
         self._losses = deque(state_dict["losses"], maxlen=self.outlier_window)
         self.frozen = bool(state_dict["frozen"])
         self.generator.set_state(state_dict["generator"])
         self._publish()
+
+
+def _same_shape(what: str, imagined: torch.Tensor, real: torch.Tensor) -> torch.Tensor:
+    """``imagined`` itself; raises when its shape is not ``real``'s (a difference would broadcast silently)."""
+    if imagined.shape != real.shape:
+        raise ValueError(f"AdaOLHook.discrepancy: imagined {what} of shape {tuple(imagined.shape)} do not match "
+                         f"the real {what} of shape {tuple(real.shape)}")
+    return imagined
 
 
 def _shadow_policy(policy: AdaWorldPolicy) -> AdaWorldPolicy:

@@ -178,7 +178,9 @@ def add_lora(policy: nn.Module, rank: int = 16, layers: int = 4, targets: Sequen
                     requires_grad={n: p.requires_grad for n, p in policy.named_parameters()})
     with torch.random.fork_rng(devices=[], enabled=seed is not None):
         if seed is not None:
-            torch.manual_seed(int(seed))
+            # the CPU default generator only: fork_rng(devices=[]) restores no other device's, and
+            # torch.manual_seed would reseed them (CUDA included); peft draws lora_A on the CPU
+            torch.random.default_generator.manual_seed(int(seed))
         _inject(peft, nets, suffixes, spec, rank, layers, alpha, dropout)
     if not spec.streams:
         raise ValueError(f"add_lora: no module of {suffixes} in the first {layers} blocks of any stream")
@@ -240,18 +242,35 @@ def lora_state_dict(policy: nn.Module) -> dict[str, dict[str, torch.Tensor]]:
 
 
 def load_lora_state_dict(policy: nn.Module, state: dict[str, dict[str, torch.Tensor]]) -> None:
-    """Set the adapters from :func:`lora_state_dict` output; every adapter weight must be given."""
+    """Set the adapters from :func:`lora_state_dict` output; every adapter weight must be given.
+
+    All or nothing: every stream's keys and shapes are checked before any is loaded, and on an
+    error the adapters are put back as they were."""
     peft = _peft()
     spec = lora_spec(policy)
-    if set(state) != set(spec.streams):
-        raise ValueError(f"adapter state for streams {sorted(state)} does not fit the policy's LoRA streams {sorted(spec.streams)}")
+    if not isinstance(state, dict) or set(state) != set(spec.streams):
+        names = sorted(state) if isinstance(state, dict) else type(state).__name__
+        raise ValueError(f"adapter state for streams {names} does not fit the policy's LoRA streams {sorted(spec.streams)}")
     nets = _stream_nets(policy)
     for name, sd in state.items():
-        expected = set(peft.get_peft_model_state_dict(nets[name], adapter_name=ADAPTER_NAME))
-        if set(sd) != expected:
-            raise ValueError(f"adapter state of stream {name!r}: missing {sorted(expected - set(sd))[:4]}, "
-                             f"unexpected {sorted(set(sd) - expected)[:4]}")
-        peft.set_peft_model_state_dict(nets[name], sd, adapter_name=ADAPTER_NAME)
+        expected = peft.get_peft_model_state_dict(nets[name], adapter_name=ADAPTER_NAME)
+        if not isinstance(sd, dict) or set(sd) != set(expected):
+            given = set(sd) if isinstance(sd, dict) else set()
+            raise ValueError(f"adapter state of stream {name!r}: missing {sorted(set(expected) - given)[:4]}, "
+                             f"unexpected {sorted(given - set(expected))[:4]}")
+        wrong = [(k, tuple(v.shape) if isinstance(v, torch.Tensor) else type(v).__name__, tuple(expected[k].shape))
+                 for k, v in sorted(sd.items()) if not isinstance(v, torch.Tensor) or v.shape != expected[k].shape]
+        if wrong:
+            raise ValueError(f"adapter state of stream {name!r}: shape mismatch (given, expected) for "
+                             + ", ".join(f"{k}: {g} vs {e}" for k, g, e in wrong[:4]))
+    before = lora_state_dict(policy)
+    try:
+        for name, sd in state.items():
+            peft.set_peft_model_state_dict(nets[name], sd, adapter_name=ADAPTER_NAME)
+    except BaseException:
+        for name, sd in before.items():
+            peft.set_peft_model_state_dict(nets[name], sd, adapter_name=ADAPTER_NAME)
+        raise
 
 
 def save_adapters(policy: nn.Module, path: str | os.PathLike) -> Path:
@@ -266,21 +285,30 @@ def save_adapters(policy: nn.Module, path: str | os.PathLike) -> Path:
 def load_adapters(policy: nn.Module, path: str | os.PathLike) -> list[str]:
     """Load adapters saved by :func:`save_adapters`; injects them first if the policy has none.
 
-    Returns the LoRA module names; raises if the saved spec does not fit the policy's adapters."""
+    Returns the LoRA module names; raises if the saved spec or weights do not fit the policy's
+    adapters, and then leaves the policy as it was (adapters injected by this call are removed)."""
     payload = torch.load(path, map_location="cpu", weights_only=True)
     if not isinstance(payload, dict) or payload.get("format") != FORMAT:
         raise ValueError(f"{path}: not an awp_rl adapter file (expected format {FORMAT!r})")
     if payload.get("version") != VERSION:
         raise ValueError(f"{path}: adapter file version {payload.get('version')!r}, expected {VERSION}")
-    saved = payload["spec"]
-    if not has_lora(policy):
+    saved = payload.get("spec")
+    if not isinstance(saved, dict) or "adapters" not in payload:
+        raise ValueError(f"{path}: adapter file without a spec or adapters")
+    added = not has_lora(policy)
+    if added:
         add_lora(policy, rank=saved["rank"], layers=saved["layers"], targets=tuple(saved["targets"]),
                  alpha=saved["alpha"], dropout=saved["dropout"], streams=list(saved["streams"]))
-    mine = lora_spec(policy).public()
-    for key in ("rank", "alpha", "layers", "modules"):
-        if mine[key] != saved[key]:
-            raise ValueError(f"{path}: saved adapters have {key}={saved[key]!r} but the policy's have {mine[key]!r}")
-    load_lora_state_dict(policy, payload["adapters"])
+    try:  # a failed load leaves the policy as it was: the adapters this call injected are removed
+        mine = lora_spec(policy).public()
+        for key in ("rank", "alpha", "layers", "modules"):
+            if mine[key] != saved.get(key):
+                raise ValueError(f"{path}: saved adapters have {key}={saved.get(key)!r} but the policy's have {mine[key]!r}")
+        load_lora_state_dict(policy, payload["adapters"])
+    except BaseException:
+        if added:
+            remove_lora(policy)
+        raise
     return lora_modules(policy)
 
 

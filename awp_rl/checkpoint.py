@@ -9,9 +9,11 @@ checkpoint (the previous one stays intact).
 """
 from __future__ import annotations
 
+import io
 import json
 import os
 import zlib
+from collections import OrderedDict
 from pathlib import Path
 from typing import Any
 
@@ -36,6 +38,9 @@ def atomic_torch_save(obj: Any, path: str | os.PathLike) -> Path:
 def save_checkpoint(path: str | os.PathLike, policy: AdaWorldPolicy, extra: dict | None = None) -> Path:
     """Save ``policy`` (config, weights, normaliser statistics) and ``extra`` (e.g. optimiser state).
 
+    ``extra`` must hold what ``torch.load(weights_only=True)`` reads (tensors, numbers, strings,
+    containers of them): anything else raises ``TypeError`` naming its key before ``path`` is touched.
+
     >>> import tempfile, torch
     >>> from awp_rl.modules import AdaWorldPolicy, PixelPatchTokenizer
     >>> policy = AdaWorldPolicy.from_preset("tiny", tokenizer=PixelPatchTokenizer(8))
@@ -47,7 +52,60 @@ def save_checkpoint(path: str | os.PathLike, policy: AdaWorldPolicy, extra: dict
     config, state_dict = _plain(policy.config()), policy.state_dict()
     payload = {"format": FORMAT, "version": VERSION, "config": config, "state_dict": state_dict,
                "extra": extra or {}, "checksum": _checksum(config, state_dict)}
+    try:  # what read_checkpoint cannot read must not replace the last good checkpoint
+        _load_bytes(_serialise(_skeleton(payload["extra"])))
+    except Exception as err:
+        raise _unloadable(extra or {}, err) from err
     return atomic_torch_save(payload, path)
+
+
+def _skeleton(obj: Any) -> Any:
+    """``obj`` with every tensor replaced by an empty one of its dtype: the same types to unpickle, no bulk."""
+    if isinstance(obj, torch.Tensor):
+        return torch.empty(0, dtype=obj.dtype)
+    if type(obj) in (dict, OrderedDict):
+        return type(obj)((k, _skeleton(v)) for k, v in obj.items())
+    if type(obj) in (list, tuple):
+        return type(obj)(_skeleton(v) for v in obj)
+    return obj
+
+
+def _serialise(obj: Any) -> bytes:
+    buffer = io.BytesIO()
+    torch.save(obj, buffer)
+    return buffer.getvalue()
+
+
+def _load_bytes(data: bytes) -> Any:
+    return torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
+
+
+def _loads(obj: Any) -> bool:
+    try:
+        _load_bytes(_serialise(_skeleton(obj)))
+    except Exception:
+        return False
+    return True
+
+
+def _unloadable(extra: dict, err: Exception) -> TypeError:
+    """The error for an ``extra`` that ``torch.load(weights_only=True)`` refuses, naming its key."""
+    expected = ("expected tensors, numbers, strings, None and lists / tuples / dicts of them "
+                "(what torch.load(weights_only=True) reads)")
+    for key, value in extra.items():
+        if _loads(value):
+            continue
+        where = f"extra[{key!r}]"
+        while isinstance(value, (dict, list, tuple)):  # down to the innermost value it refuses
+            items = value.items() if isinstance(value, dict) else enumerate(value)
+            inner = next(((k, v) for k, v in items if not _loads(v)), None)
+            if inner is None:
+                break
+            where, value = f"{where}[{inner[0]!r}]", inner[1]
+        return TypeError(f"save_checkpoint: {where} is a {type(value).__name__} that read_checkpoint cannot "
+                         f"load; {expected}; nothing was written")
+    return TypeError(f"save_checkpoint: extra would not load with torch.load(weights_only=True) ({err}); "
+                     f"{expected}; nothing was written")
 
 
 def _checksum(config: dict, state_dict: dict) -> int:

@@ -209,3 +209,22 @@ def test_interrupted_save_keeps_the_previous_file(tmp_path, monkeypatch):
     assert path.read_bytes() == before
     assert sorted(p.name for p in tmp_path.iterdir()) == ["awp.pt"]  # no temporary file left
     assert load_checkpoint(path)[1]["extra"]["step"] == 1
+
+
+def test_extra_that_would_not_load_is_refused_before_the_file_is_touched(tmp_path):
+    """An ``extra`` value that read_checkpoint (weights_only=True) refuses raises a TypeError naming
+    its key, and the last good checkpoint stays in place."""
+    import pathlib
+
+    import numpy as np
+
+    policy = _make_policy()
+    path = save_checkpoint(tmp_path / "awp.pt", policy, extra={"step": 1})
+    before = path.read_bytes()
+    with pytest.raises(TypeError, match=r"extra\['data'\] is a PosixPath"):
+        save_checkpoint(path, policy, extra={"step": 2, "data": pathlib.Path("/x/demos")})
+    with pytest.raises(TypeError, match=r"extra\['trainer'\]\['best'\]\[1\] is a float64"):
+        save_checkpoint(path, policy, extra={"trainer": {"best": [1.0, np.float64(0.9)]}})
+    assert path.read_bytes() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["awp.pt"]
+    assert load_checkpoint(path)[1]["extra"]["step"] == 1

@@ -222,3 +222,74 @@ def test_recipe_dataset_of_another_request_is_kept_when_shared_or_resumed(tmp_pa
     assert read_metadata(demos) == collected
     storage = make_dataset(cfg(**{"env.block_angle": "cos_sin"}), progress=False)  # a fresh run: its own folder
     assert read_metadata(demos)["env_kwargs"]["block_angle"] == "cos_sin" and storage[0]["state"].shape[-1] == 6
+
+
+def test_write_steps_refuses_a_chunk_of_another_layout(tmp_path):
+    """A chunk missing a key of the first chunk, with an extra key, or with another dtype is refused
+    with a ValueError naming the key and the chunk's index, instead of being written as zeros."""
+    from awp_rl.data.storage import write_steps
+
+    def chunk(ep, force=True, dtype=torch.float32):
+        td = TensorDict(episode=torch.full((3,), ep), action=torch.ones(3, 2, dtype=dtype), batch_size=[3])
+        if force:
+            td["force"] = torch.ones(3, 6)
+        return td
+
+    with pytest.raises(ValueError, match="chunk 1 has no key 'force'"):
+        write_steps(tmp_path / "missing", [chunk(0), chunk(1, force=False)], 6)
+    with pytest.raises(ValueError, match=r"chunk 1 has keys \['force'\]"):
+        write_steps(tmp_path / "extra", [chunk(0, force=False), chunk(1)], 6)
+    with pytest.raises(ValueError, match="chunk 2 has 'action' of dtype torch.float64, expected torch.float32"):
+        write_steps(tmp_path / "dtype", [chunk(0), chunk(1), chunk(2, dtype=torch.float64)], 9)
+    assert not any(tmp_path.iterdir())  # nothing written, no temporary directory left
+
+
+def test_a_request_with_tuples_matches_its_own_metadata(tmp_path):
+    """Tuples in env_kwargs read back as lists: an identical request returns the dataset without
+    collecting again, and a resume keeps the finished episodes."""
+    def factory(size=8, pad=(0, 0)):
+        assert isinstance(pad, tuple)  # the env gets the kwargs as given
+        return CountingPixelEnv(size)
+
+    path = tmp_path / "demos"
+    collect_demonstrations(factory, expert, 2, path, seeds=0, progress=False, env_kwargs={"pad": (0, 0)})
+
+    def no_expert(env, td):
+        raise AssertionError("should not collect again")
+
+    again = collect_demonstrations(factory, no_expert, 2, path, seeds=0, progress=False, env_kwargs={"pad": (0, 0)})
+    assert len(again) == 3 + 4
+
+    calls = []
+
+    def flaky_expert(env, td):
+        calls.append(1)
+        if len(calls) == 5:  # in the second episode (lengths 3, 4, 5)
+            raise _Interrupt
+        return expert(env, td)
+
+    with pytest.raises(_Interrupt):
+        collect_demonstrations(factory, flaky_expert, 3, tmp_path / "d", seeds=0, progress=False,
+                               env_kwargs={"pad": (0, 0)})
+    resumed = []
+
+    def counting_expert(env, td):
+        resumed.append(1)
+        return expert(env, td)
+
+    collect_demonstrations(factory, counting_expert, 3, tmp_path / "d", seeds=0, progress=False,
+                           env_kwargs={"pad": (0, 0)})
+    assert len(resumed) == 4 + 5  # the finished first episode was kept
+
+
+def test_resume_false_on_a_dataset_of_the_same_request_says_why(tmp_path):
+    """resume=False without overwrite on a dataset of the same request names the reason, not an
+    empty list of differences."""
+    path = tmp_path / "demos"
+    collect_demonstrations(CountingPixelEnv, expert, 1, path, seeds=0, progress=False)
+    with pytest.raises(FileExistsError, match="same request and resume=False") as err:
+        collect_demonstrations(CountingPixelEnv, expert, 1, path, seeds=0, progress=False, resume=False)
+    assert "()" not in str(err.value)
+    storage = collect_demonstrations(CountingPixelEnv, expert, 1, path, seeds=0, progress=False, resume=False,
+                                     overwrite=True)
+    assert len(storage) == 3

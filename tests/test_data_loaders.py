@@ -220,3 +220,27 @@ def test_lerobot_bad_layouts(tmp_path):
     root = _write_lerobot(tmp_path / "d", "v1.6")
     with pytest.raises(ValueError, match="codebase_version"):
         load_lerobot(root, progress=False)
+
+
+def test_lerobot_second_wrist_camera_gets_its_own_key(tmp_path):
+    """Only the first wrist camera maps to pixels_wrist, a second one to pixels_<name> (not over the
+    first); two columns mapped to one key (e.g. through key_map) are refused."""
+    root = _write_lerobot(tmp_path / "ds", "v2.1")
+    cams = {"observation.images.cam_left_wrist": 20, "observation.images.cam_right_wrist": 30}
+    info = json.loads((root / "meta" / "info.json").read_text())
+    info["features"].update({c: {"dtype": "image", "shape": [6, 5, 3]} for c in cams})
+    (root / "meta" / "info.json").write_text(json.dumps(info))
+    for f in sorted((root / "data" / "chunk-000").glob("*.parquet")):
+        table = pq.read_table(f)
+        for cam, value in cams.items():
+            png = _png(np.full((6, 5, 3), value, np.uint8))
+            table = table.append_column(cam, pa.array([{"bytes": png, "path": None}] * table.num_rows,
+                                                      pa.struct([("bytes", pa.binary()), ("path", pa.string())])))
+        pq.write_table(table, f)
+    data = load_lerobot(root, progress=False)[:]
+    assert data["pixels"][:, 0, 0, 0].tolist() == list(range(sum(LENGTHS)))
+    assert (data["pixels_wrist"] == 20).all() and (data["pixels_cam_right_wrist"] == 30).all()
+    assert (data["next", "pixels_cam_right_wrist"] == 30).all()
+    with pytest.raises(ValueError, match=r"'observation.image' and 'observation.images.cam_left_wrist' both map to "
+                                         r"the key 'pixels'"):
+        load_lerobot(root, progress=False, key_map={"observation.images.cam_left_wrist": "pixels"})

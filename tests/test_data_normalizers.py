@@ -103,3 +103,31 @@ def test_errors_name_the_key():
         Normalizers.from_data(data, {"action": "zscore"})
     with pytest.raises(KeyError, match="force"):
         Normalizers.from_data(data, {"action": "minmax"}).normalize(data["force"], key="force")
+
+
+@pytest.mark.parametrize("cls", [MinMaxNormalizer, QuantileNormalizer])
+def test_non_finite_statistics_are_refused(cls):
+    """NaN or inf samples give non-finite statistics, refused with a ValueError naming the
+    dimensions (NaN passes a ``high < low`` check); Normalizers names the key."""
+    x = torch.tensor([[0.0, 1.0, 0.0], [float("nan"), 2.0, float("inf")], [10.0, 3.0, 1.0]])
+    with pytest.raises(ValueError, match=r"non-finite statistics in dimension\(s\) \[0, 2\]"):
+        cls.from_data(x)
+    with pytest.raises(ValueError, match=r"key 'action'.*dimension\(s\) \[0, 2\]"):
+        Normalizers.from_data({"action": x}, {"action": "minmax" if cls is MinMaxNormalizer else "quantile"})
+    with pytest.raises(ValueError, match=r"dimension\(s\) \[1\]"):
+        cls(torch.zeros(2), torch.tensor([1.0, float("nan")]))
+
+
+@pytest.mark.filterwarnings("ignore:for .* copying from a non-meta parameter:UserWarning")
+def test_loaded_statistics_stay_on_the_module_device():
+    """Statistics resized by load_state_dict live on the normaliser's device (the model was moved
+    before loading; "meta" stands in for "cuda"), not on the checkpoint's."""
+    src = Normalizers.from_data(_data(), {"action": "minmax", "force": "quantile"})
+    dst = Normalizers.from_spec(src.spec()).to("meta")
+    dst.load_state_dict(src.state_dict())
+    for name in ("action", "force"):
+        assert dst[name].low.device.type == "meta" and dst[name].high.device.type == "meta"
+        assert dst[name].low.shape == src[name].low.shape and dst[name].low.dtype == torch.float32
+    cpu = Normalizers.from_spec(src.spec())
+    cpu.load_state_dict(src.state_dict())
+    assert torch.equal(cpu["force"].high, src["force"].high)

@@ -194,3 +194,40 @@ def test_bad_arguments_and_missing_keys_are_named():
         make_window_sampler(no_action, 2, 4).sample()
     only_state = make_window_sampler(storage, 2, 4, keys=WindowKeys(history=("state",)), batch_size=2, seed=0).sample()
     assert "pixels" not in only_state.keys() and only_state["state"].shape == (2, 2, 2)
+
+
+def test_numpy_and_0d_tensor_indices_return_one_window():
+    """A numpy integer or a 0-d tensor index returns one window like an int (torch Subset and
+    samplers pass such indices), not a batch of one."""
+    import numpy as np
+
+    ds = WindowDataset(_storage(_make_steps()), history=2, horizon=3)
+    item = ds[3]
+    for index in (np.int64(3), np.array(3), torch.tensor(3)):
+        window = ds[index]
+        assert window.batch_size == item.batch_size == torch.Size([])
+        assert (window == item).all()
+    assert ds[np.arange(2)].batch_size == (2,) and ds[torch.tensor([3])].batch_size == (1,)
+    loader = torch.utils.data.DataLoader(torch.utils.data.Subset(ds, np.arange(4)), batch_size=2,
+                                         collate_fn=torch.stack)
+    assert next(iter(loader))["state"].shape == (2, 2, 2)
+
+
+def test_a_full_storage_without_a_cursor_is_not_a_ring(tmp_path):
+    """A dataset read from disk (or a TensorStorage of data) holds its steps in order: its last episode is
+    not joined to its first when both carry the same id (two datasets concatenated), so no window
+    crosses from one into the other, and ``episodes`` agrees with the metadata."""
+    from awp_rl.data.storage import read_metadata, write_steps
+
+    ids = torch.tensor([0, 0, 0, 1, 1, 0, 0, 0])
+    steps = TensorDict(episode=ids, state=torch.arange(8.0)[:, None], action=torch.arange(8.0)[:, None], batch_size=[8])
+    storage = write_steps(tmp_path / "ds", [steps], 8)
+    ds = WindowDataset(storage, history=3, horizon=2)
+    starts, lengths = ds.sampler.episodes()
+    assert starts.tolist() == [0, 3, 5] and lengths.tolist() == read_metadata(tmp_path / "ds")["episode_lengths"]
+    for i in range(len(ds)):
+        window = ds[i]
+        states = window["state"][:, 0].long()
+        actions = window["action"][~window["action_is_pad"]][:, 0].long()
+        assert len({int(ids[j]) for j in states.tolist() + actions.tolist()}) == 1  # one episode
+        assert (states.diff() >= 0).all() and (actions.diff() > 0).all()

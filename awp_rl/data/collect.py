@@ -110,7 +110,8 @@ def collect_demonstrations(
     if n_episodes < 1 or len(seeds) != n_episodes:
         raise ValueError(f"need n_episodes >= 1 and one seed per episode, got n_episodes={n_episodes}, {len(seeds)} seeds")
     request = {"n_episodes": n_episodes, "seeds": seeds, "env_kwargs": env_kwargs, "max_steps": max_steps}
-    json.dumps(request)  # fail early on non-serialisable env kwargs
+    # as it reads back from the metadata (tuples become lists); fails early on non-serialisable env kwargs
+    request = json.loads(json.dumps(request))
 
     if path.exists():
         meta = read_metadata(path)
@@ -118,6 +119,9 @@ def collect_demonstrations(
         if resume and same:
             return read_steps(path)
         if not overwrite:
+            if same:
+                raise FileExistsError(f"{path} holds a dataset of this same request and resume=False does not "
+                                      "reuse it; pass overwrite=True to collect it again, or resume=True to return it")
             raise DatasetRequestError(path, _differences({k: meta.get(k) for k in request}, request))
 
     lock = _lock(path)  # two collections into one path would overwrite each other's episodes

@@ -191,15 +191,29 @@ def _default_key(column: str, cameras: list[str]) -> NestedKey:
         return "state"
     if column in cameras:
         cam = column.split(".")[-1]
-        if "wrist" in cam:
-            return "pixels_wrist"
-        others = [c for c in cameras if "wrist" not in c.split(".")[-1]]
-        return "pixels" if column == others[0] else f"pixels_{cam}"
+        wrist = "wrist" in cam
+        alike = [c for c in cameras if ("wrist" in c.split(".")[-1]) == wrist]
+        if column == alike[0]:  # the first wrist camera, the first other camera
+            return "pixels_wrist" if wrist else "pixels"
+        return f"pixels_{cam}"
     if column.startswith("next."):
         return ("next", column[len("next."):])
     if column.startswith("observation."):
         return column[len("observation."):].replace(".", "_")
     return column.replace(".", "_")
+
+
+def _check_unique_keys(mapping: Mapping[str, NestedKey | None]) -> None:
+    """Raise if two columns map to one key (the second would overwrite the first)."""
+    columns: dict[NestedKey, str] = {}
+    for column, key in mapping.items():
+        if key is None:
+            continue
+        norm = (key,) if isinstance(key, str) else tuple(key)
+        if norm in columns:
+            raise ValueError(f"LeRobot columns {columns[norm]!r} and {column!r} both map to the key {key!r}; "
+                             "expected one column per key (give one of them another key with key_map)")
+        columns[norm] = column
 
 
 def _read_episodes_meta(root: Path, version: str) -> list[dict]:
@@ -308,8 +322,8 @@ def load_lerobot(
     Column → key (override any with ``key_map``; map a column to ``None`` to drop it):
     ``observation.state`` → ``state``; ``action`` → ``action``; ``episode_index`` → ``episode``;
     camera features (``dtype`` image/video, e.g. ``observation.image``,
-    ``observation.images.top``) → ``pixels`` (first camera), ``pixels_wrist`` (a camera named
-    ``*wrist*``), ``pixels_<name>`` (others), as uint8 ``[3, H, W]``; ``next.reward`` /
+    ``observation.images.top``) → ``pixels`` (first camera), ``pixels_wrist`` (the first camera
+    named ``*wrist*``), ``pixels_<name>`` (others), as uint8 ``[3, H, W]``; ``next.reward`` /
     ``next.done`` / ``next.success`` → ``("next", ...)``; other ``observation.x`` → ``x``;
     ``frame_index``, ``index``, ``timestamp``, ``task_index`` are kept.
 
@@ -344,6 +358,7 @@ def load_lerobot(
 
     mapping = {c: _default_key(c, cameras) for c in features}
     mapping.update(key_map or {})
+    _check_unique_keys(mapping)
     required = ["episode_index", "frame_index", "index", "timestamp", "action"]
     obs_keys = [k for c, k in mapping.items() if k is not None and (c.startswith("observation.") or c in cameras)]
     seen: set[int] = set()

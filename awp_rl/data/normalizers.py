@@ -51,6 +51,12 @@ class _AffineNormalizer(nn.Module):
         high = torch.zeros(0) if high is None else torch.as_tensor(high, dtype=torch.float32)
         if low.shape != high.shape:
             raise ValueError(f"low and high must have the same shape, got {tuple(low.shape)} and {tuple(high.shape)}")
+        bad = (~torch.isfinite(low) | ~torch.isfinite(high)).reshape(-1)
+        if bad.any():
+            dims = bad.nonzero().squeeze(-1).tolist()
+            raise ValueError(f"low and high must be finite, got non-finite statistics in dimension(s) {dims} "
+                             f"(low {low.reshape(-1)[bad].tolist()}, high {high.reshape(-1)[bad].tolist()}); "
+                             "remove NaN / inf samples from the data")
         if (high < low).any():
             raise ValueError("high must be >= low in every dimension")
         self.clip = clip
@@ -61,8 +67,9 @@ class _AffineNormalizer(nn.Module):
         # statistics of any size can be loaded into a normaliser built without them
         for name in ("low", "high"):
             value = state_dict.get(prefix + name)
-            if value is not None and value.shape != getattr(self, name).shape:
-                setattr(self, name, torch.empty_like(value, dtype=torch.float32))
+            current = getattr(self, name)
+            if value is not None and value.shape != current.shape:  # on the module's device, not the file's
+                setattr(self, name, torch.empty(value.shape, dtype=torch.float32, device=current.device))
         super()._load_from_state_dict(state_dict, prefix, *args, **kwargs)
 
     @property
@@ -195,7 +202,10 @@ class Normalizers(nn.ModuleDict):
             value = data.get(key, None) if isinstance(data, TensorDictBase) else data.get(key)
             if value is None:
                 raise KeyError(f"no data for key {key!r} to compute normalisation statistics")
-            out[key] = NORMALIZERS[kind].from_data(torch.as_tensor(value).float(), **kwargs)
+            try:
+                out[key] = NORMALIZERS[kind].from_data(torch.as_tensor(value).float(), **kwargs)
+            except ValueError as err:
+                raise ValueError(f"normalisation statistics of key {key!r}: {err}") from None
         return cls(out)
 
     @classmethod

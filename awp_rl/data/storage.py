@@ -73,7 +73,8 @@ def write_steps(
     Args:
         path: the dataset directory to create.
         chunks: an iterable of TensorDicts with batch size ``[n]`` that concatenate (in order) to
-            ``n_steps`` steps; all share the keys, dtypes and shapes of the first.
+            ``n_steps`` steps; all share the keys, dtypes and shapes of the first (a chunk that
+            does not raises ``ValueError`` naming the key and the chunk's index).
         n_steps: total number of steps.
         metadata: JSON-serialisable fields added to ``meta.json``.
         overwrite: replace an existing dataset at ``path`` (otherwise ``FileExistsError``).
@@ -92,10 +93,14 @@ def write_steps(
     out = None
     cursor = 0
     try:
-        for chunk in chunks:
+        layout = None
+        for index, chunk in enumerate(chunks):
             if out is None:
                 # allocate the full [n_steps] memmap from the first chunk's layout
+                layout = _layout(chunk)
                 out = chunk[:1].expand(n_steps).memmap_like(prefix=tmp / DATA_DIR)
+            else:
+                _check_layout(chunk, layout, index)
             n = chunk.shape[0]
             if cursor + n > n_steps:
                 raise ValueError(f"chunks hold more than the announced n_steps={n_steps}")
@@ -172,6 +177,34 @@ def storage_data(storage) -> TensorDictBase:
     if not isinstance(data, TensorDictBase):
         raise TypeError(f"expected a storage of TensorDicts, got {type(data)}")
     return data
+
+
+def _layout(chunk: TensorDictBase) -> dict:
+    """``{key: (dtype, per-step shape)}`` of a chunk's leaves."""
+    return {
+        key: (value.dtype, tuple(value.shape[1:]))
+        for key, value in chunk.items(include_nested=True, leaves_only=True)
+    }
+
+
+def _check_layout(chunk: TensorDictBase, layout: dict, index: int) -> None:
+    """Raise if ``chunk`` does not have the keys, dtypes and shapes of the first chunk."""
+    have = _layout(chunk)
+    for key, (dtype, shape) in layout.items():
+        if key not in have:
+            raise ValueError(f"chunk {index} has no key {_key_str(key)!r}, which the first chunk has")
+        if have[key][0] != dtype:
+            raise ValueError(
+                f"chunk {index} has {_key_str(key)!r} of dtype {have[key][0]}, expected {dtype} as in the first chunk"
+            )
+        if have[key][1] != shape:
+            raise ValueError(
+                f"chunk {index} has {_key_str(key)!r} of per-step shape {list(have[key][1])}, "
+                f"expected {list(shape)} as in the first chunk"
+            )
+    extra = [_key_str(key) for key in have if key not in layout]
+    if extra:
+        raise ValueError(f"chunk {index} has keys {extra} that the first chunk has not")
 
 
 def _replace_dir(src: Path, dst: Path) -> None:

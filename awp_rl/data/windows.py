@@ -151,6 +151,7 @@ class WindowSampler:
         self._boundaries = SliceSampler(
             slice_len=1, traj_key=traj_key, strict_length=False, cache_values=True, truncated_key=None, init_key=None
         )
+        self._runs = None  # ((data pointer, length), starts, lengths) of a storage without a write cursor
 
     # --- episode boundaries -------------------------------------------------------------------
     def _storage(self):
@@ -172,6 +173,16 @@ class WindowSampler:
                 f"the storage has no trajectory key {self.traj_key!r}; available keys: "
                 f"{sorted(map(str, data.keys(include_nested=True, leaves_only=True)))}"
             )
+        if getattr(storage, "_last_cursor_index", None) is None:
+            # Never written through a cursor (read_steps, the loaders, TensorStorage(data)): the steps are
+            # in order and nothing wraps around. SliceSampler would treat such a full storage as a ring
+            # and join its last episode to its first when they share an id.
+            ids = data.get(self.traj_key)[: len(storage)].reshape(-1)
+            key = (ids.data_ptr(), len(ids))
+            if self._runs is None or self._runs[0] != key:
+                _, lengths = torch.unique_consecutive(ids, return_counts=True)
+                self._runs = (key, lengths.cumsum(0) - lengths, lengths)
+            return self._runs[1], self._runs[2]
         start, _, lengths = self._boundaries._get_stop_and_length(storage)
         start = start[:, 0]
         order = start.argsort()
@@ -289,7 +300,7 @@ class WindowDataset(torch.utils.data.Dataset):
         if isinstance(index, slice):
             index = range(*index.indices(len(self)))
         batch = self.sampler.window(index)
-        return batch[0] if isinstance(index, int) else batch
+        return batch[0] if isinstance(index, int) or getattr(index, "ndim", None) == 0 else batch  # numpy / 0-d ints
 
 
 def make_window_sampler(

@@ -26,7 +26,9 @@ from __future__ import annotations
 
 import contextlib
 import copy
+import difflib
 import functools
+import inspect
 import math
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
@@ -229,8 +231,28 @@ class EvalSeeds(Transform):
         return observation_spec
 
 
+def _env_step_limit(env: EnvBase) -> int | None:
+    """The step limit the env applies itself (a ``StepCounter`` among its transforms, or ``max_steps``)."""
+    limits = []
+    while env is not None:
+        limit = getattr(env, "max_steps", None)
+        if isinstance(limit, int) and not isinstance(limit, bool):
+            limits.append(limit)
+        transform = getattr(env, "transform", None)
+        for t in (list(transform) if isinstance(transform, Compose) else [transform]):
+            if isinstance(t, StepCounter) and t.max_steps is not None:
+                limits.append(int(t.max_steps))
+        env = getattr(env, "base_env", None)
+    return min(limits) if limits else None
+
+
 def _worker(env_factory: EnvFactory, seeds: Sequence[int], max_steps: int) -> EnvBase:
     env = env_factory(int(seeds[0]))
+    limit = _env_step_limit(env)
+    if limit is not None and max_steps > limit:
+        raise ValueError(f"max_steps={max_steps} exceeds the env's own step limit of {limit} steps: its episodes "
+                         f"would end at {limit}; build the env with a limit of at least {max_steps} (e.g. "
+                         f"env.max_steps) or evaluate with max_steps <= {limit}")
     transforms: list[Transform] = [EvalSeeds(seeds)]
     if "is_init" not in env.observation_spec.keys():
         transforms.append(InitTracker())
@@ -354,8 +376,10 @@ def _run_episodes(env: EnvBase, actor, seeds: list[int], *, success_key: NestedK
             total += reward
             steps += 1
             flag = _flat(nxt, success_key, n)
-            if flag is not None:
-                success |= flag.bool().cpu()
+            if flag is None:
+                raise KeyError(f"success_key {success_key!r} is not in the env's step output; it has "
+                               f"{sorted(map(str, nxt.keys(include_nested=True, leaves_only=True)))}")
+            success |= flag.bool().cpu()
             seed = _flat(nxt, "eval_seed", n).cpu()
             done = _flat(nxt, "done", n).bool().cpu()
             for i in torch.nonzero(done).flatten().tolist():
@@ -410,6 +434,7 @@ def evaluate_policy(policy, env_factory: EnvFactory, seeds: Iterable[int], *, n_
             baseline trained first, other cells), and rows of one run share their noise.
         **info: stored in :attr:`EvalResult.info`.
     """
+    _check_info(info, evaluate_policy)
     seeds = check_eval_seeds(seeds, demo_seeds)
     if int(max_steps) < 1:
         raise ValueError(f"max_steps must be >= 1, got {max_steps}")
@@ -436,6 +461,16 @@ def evaluate_policy(policy, env_factory: EnvFactory, seeds: Iterable[int], *, n_
     if awp:
         meta["num_steps"] = int(num_steps or policy.num_steps)
     return EvalResult.from_episodes(episodes, time.perf_counter() - start, **meta, **info)
+
+
+def _check_info(info: Mapping[str, Any], function: Callable) -> None:
+    """Free-form ``**info`` metadata must not be a misspelt keyword (it would be stored and ignored)."""
+    params = [name for name in inspect.signature(function).parameters if name != "info"]
+    for key in info:
+        close = difflib.get_close_matches(key, params, n=1, cutoff=0.8)
+        if close:
+            raise TypeError(f"{function.__name__}() got an unexpected keyword argument {key!r} "
+                            f"(did you mean {close[0]!r}?); other keywords are stored in EvalResult.info")
 
 
 def evaluate_random(env_factory: EnvFactory, seeds: Iterable[int], max_steps: int, *, num_envs: int = 1,

@@ -185,6 +185,8 @@ def _gains_text(gains: list[dict], base: str, adapted: str) -> str:
     for g in gains:
         helped = abs(g["gain"]) > 2 * g["gain_sem"]
         verdict = ("helped" if g["gain"] > 0 else "hurt") if helped else "no clear change"
+        if g["n_seeds"] < 2:  # no spread to judge a difference by
+            verdict = "too few seeds to tell"
         lines.append(f"- {domain_label(g['domain'])}: {base} {g['base']:.3f} -> {adapted} "
                      f"{g['adapted']:.3f} ({g['gain']:+.3f} ± {g['gain_sem']:.3f}, "
                      f"{'paired over ' if g.get('paired') else ''}{g['n_seeds']} seeds): {verdict}")

@@ -356,3 +356,19 @@ def test_make_domains_takes_a_persistent_texture():
     assert seeds == [3, None]
     with pytest.raises(ValueError, match=r"texture@x.*texture@<k>"):
         make_domains(cfg, ["texture@x"])
+
+
+def test_misspelt_keys_and_a_step_limit_beyond_the_envs_are_refused():
+    """A success key the env does not write, a keyword one letter off a parameter (it would land in
+    ``info`` unused) and an evaluation ``max_steps`` beyond the env's own step limit (episodes would end
+    there while the result records the longer limit) raise, naming the value."""
+    with pytest.raises(KeyError, match="success_key 'is_sucess' is not in the env's step output.*is_success"):
+        evaluate_policy(_TowardsCentre(), _state_env, [0], n_action_steps=None, max_steps=3, success_key="is_sucess")
+    with pytest.raises(TypeError, match="'scor_key' \\(did you mean 'score_key'\\?\\)"):
+        evaluate_policy(_TowardsCentre(), _state_env, [0], n_action_steps=None, max_steps=3, scor_key="coverage")
+    with pytest.raises(TypeError, match="did you mean 'num_envs'"):
+        evaluate_random(_state_env, [0], max_steps=3, num_env=2)
+    with pytest.raises(ValueError, match="max_steps=320 exceeds the env's own step limit of 300"):
+        evaluate_policy(_TowardsCentre(), _state_env, [0], n_action_steps=None, max_steps=320)
+    ok = evaluate_policy(_TowardsCentre(), _state_env, [0], n_action_steps=None, max_steps=3, domain="original")
+    assert ok.info["domain"] == "original" and ok.n_episodes == 1

@@ -173,3 +173,15 @@ def test_plots_name_the_extra(monkeypatch, tmp_path):
     monkeypatch.setattr(importlib, "import_module", lambda name, *a: no_matplotlib(name))
     with pytest.raises(ImportError, match=r"awp_rl\[plots\]"):
         plot_scores(_rows(), tmp_path / "s.png")
+
+
+def test_a_single_seed_cannot_tell_whether_adaol_helped():
+    """With one seed per cell there is no spread (standard error 0): any difference would pass the 2 s.e.
+    test, so the verdict says the seeds are too few instead of "helped" or "hurt"."""
+    from awp_rl.results import _gains_text
+
+    rows = [SuiteRow(m, "light", EvalResult.from_episodes([EpisodeRecord(0, x, False, 100)], 1.0))
+            for m, x in (("AWP", 0.40), ("AWP(ol)", 0.41))]
+    (g,) = adaol_gains(rows)
+    assert g["n_seeds"] == 1 and g["gain_sem"] == 0.0
+    assert _gains_text([g], "AWP", "AWP(ol)").endswith("1 seeds): too few seeds to tell")

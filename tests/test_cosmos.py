@@ -320,6 +320,13 @@ class TestWithoutExtra:
 
 @needs_cosmos
 class TestWanVAETokenizer:
+    def test_a_frozen_vae_stays_in_eval_mode_inside_a_training_model(self):
+        """A parent's ``.train()`` leaves a frozen VAE in eval mode (its dropout, if any, stays off);
+        an unfrozen one follows the parent."""
+        frozen, trained = WanVAETokenizer(config=TINY_VAE), WanVAETokenizer(config=TINY_VAE, freeze=False)
+        torch.nn.ModuleList([frozen, trained]).train()
+        assert frozen.training and not frozen.vae.training and trained.vae.training
+
     @pytest.mark.parametrize("future_frames", [2, 4, 5])
     def test_policy_imagines_as_many_future_latents_as_training_encodes(self, future_frames):
         """Mode II sampling makes the latent frames the tokenizer encodes from ``future_frames`` real

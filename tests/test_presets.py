@@ -77,6 +77,27 @@ def test_presets_are_consistent(name):
     assert h.future_frames * h.frame_stride <= h.horizon
 
 
+@pytest.mark.parametrize("bad, match", [
+    (dict(dim=33), "dim must be even"), (dict(rope_scale=(1.0, 3.0)), "rope_scale must be three positive"),
+    (dict(max_size=(4, 4)), "max_size must be three positive"), (dict(patch_size=(1, 0, 2)), "patch_size must be three"),
+    (dict(out_channels=0), "out_channels must be a positive int"), (dict(max_len=0), "max_len must be a positive"),
+    (dict(mlp_ratio=0.001), "MLP of at least one unit"),
+])
+def test_stream_configs_that_would_fail_later_are_refused(bad, match):
+    """Values that built a stream which then crashed (or silently mis-sized a table) are refused by name."""
+    with pytest.raises(ValueError, match=match):
+        StreamConfig(**bad)
+    with pytest.raises(ValueError, match="force_history must be a positive int or None, got -3"):
+        Horizons(force_history=-3)
+
+
+def test_conv_autoencoder_widths_not_divisible_by_8():
+    """Any base width builds (its GroupNorms take the largest group count <= 8 that divides the width)."""
+    for base in (6, 12, 20):
+        tok = ConvAutoencoderTokenizer(latent_channels=4, downsample=4, base_channels=base)
+        assert tok.encode(torch.randint(0, 256, (1, 1, 3, 16, 16), dtype=torch.uint8)).shape[2] == 4
+
+
 def test_paper_horizons():
     """PushT / LIBERO settings of the paper: history 5, action horizon 20."""
     h = preset("paper").horizons

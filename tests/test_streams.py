@@ -102,6 +102,18 @@ def test_state_and_text_keys_follow_the_config(prefix):
     assert (stream.module(x, mask, t, state, text + 1.0) - base).abs().max() > 1e-4
 
 
+def test_pooled_text_is_the_mean_over_the_prompt_not_its_padding():
+    """The T5 encoder zeroes every position past the prompt (Cosmos' 512-token layout): the pooled text
+    is the mean over the prompt's tokens, so padding a prompt to any length does not change it."""
+    stream = _make("action", text_pool_dim=16)
+    g = torch.Generator().manual_seed(3)
+    prompt = torch.randn(2, 5, 16, generator=g)
+    padded = torch.cat([prompt, torch.zeros(2, 507, 16)], dim=1)
+    _, pooled = stream.module._text(prompt)
+    _, pooled_padded = stream.module._text(padded)
+    assert torch.allclose(pooled, prompt.mean(dim=1)) and torch.allclose(pooled_padded, pooled, atol=1e-6)
+
+
 def test_world_model_text_cross_attention():
     stream = _make("world_model", text_dim=16)
     assert all(block.cross_attn is not None for block in stream.module.blocks)

@@ -76,6 +76,18 @@ class TestT5TextEncoder:
         assert not any(p.requires_grad for p in encoder.parameters())
         assert not encoder.encoder.training
 
+    def test_stays_in_eval_mode_inside_a_training_model(self, encoder):
+        """A parent's ``.train()`` must not switch the frozen encoder's dropout on: the same prompt
+        gives the same embedding in a model being trained."""
+        parent = torch.nn.ModuleDict({"text": encoder})
+        try:
+            before = encoder.encode("push the block")
+            parent.train()
+            assert parent.training and not encoder.encoder.training
+            assert torch.equal(encoder.encode("push the block"), before)
+        finally:
+            parent.eval()
+
     def test_rejects_bad_input(self, encoder, tmp_path):
         with pytest.raises(TypeError, match="non-empty list of strings"):
             encoder.encode([])

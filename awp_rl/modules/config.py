@@ -66,9 +66,20 @@ class StreamConfig:
         for name in ("dim", "depth", "num_heads", "head_dim", "adaln_lora_dim", "in_channels"):
             value = getattr(self, name)
             _check(isinstance(value, int) and value > 0, f"StreamConfig.{name} must be a positive int, got {value!r}")
+        for name in ("max_len", "max_views"):
+            value = getattr(self, name)
+            _check(isinstance(value, int) and value > 0, f"StreamConfig.{name} must be a positive int, got {value!r}")
+        _check(self.out_channels is None or (isinstance(self.out_channels, int) and self.out_channels > 0),
+               f"StreamConfig.out_channels must be a positive int or None, got {self.out_channels!r}")
         _check(self.head_dim % 2 == 0, f"StreamConfig.head_dim must be even for RoPE, got {self.head_dim}")
-        _check(self.mlp_ratio > 0, f"StreamConfig.mlp_ratio must be > 0, got {self.mlp_ratio}")
-        _check(len(self.patch_size) == 3, f"StreamConfig.patch_size must be (t, h, w), got {self.patch_size!r}")
+        _check(self.dim % 2 == 0, f"StreamConfig.dim must be even (sin and cos halves of the timestep embedding), "
+                                  f"got {self.dim}")
+        _check(self.mlp_ratio > 0 and int(self.dim * self.mlp_ratio) > 0,
+               f"StreamConfig.mlp_ratio must give an MLP of at least one unit (mlp_ratio * dim >= 1), got {self.mlp_ratio}")
+        for name in ("patch_size", "rope_scale", "max_size"):
+            value = getattr(self, name)
+            _check(len(value) == 3 and all(v > 0 for v in value),
+                   f"StreamConfig.{name} must be three positive values (t, h, w), got {value!r}")
         # dataclasses from YAML/JSON come back as lists: normalise to tuples
         object.__setattr__(self, "patch_size", tuple(int(p) for p in self.patch_size))
         object.__setattr__(self, "rope_scale", tuple(float(r) for r in self.rope_scale))
@@ -115,6 +126,8 @@ class Horizons:
         for name in ("history", "horizon", "future_frames", "frame_stride"):
             value = getattr(self, name)
             _check(isinstance(value, int) and value > 0, f"Horizons.{name} must be a positive int, got {value!r}")
+        _check(self.force_history is None or (isinstance(self.force_history, int) and self.force_history > 0),
+               f"Horizons.force_history must be a positive int or None, got {self.force_history!r}")
         _check(
             self.future_frames * self.frame_stride <= self.horizon,
             f"Horizons: future_frames*frame_stride = {self.future_frames * self.frame_stride} must be <= "

@@ -97,7 +97,10 @@ class StreamNet(nn.Module):
         if text is None:
             return None, None
         context = text if self.cfg.text_dim is not None else None
-        pooled = text.mean(dim=1) if self.cfg.text_pool_dim is not None else None
+        pooled = None
+        if self.cfg.text_pool_dim is not None:  # the mean over the prompt's tokens, not its zero padding
+            real = (text != 0).any(dim=-1, keepdim=True).to(text.dtype)  # [B, L, 1]
+            pooled = (text * real).sum(dim=1) / real.sum(dim=1).clamp(min=1)
         return context, pooled
 
     # -- interface ------------------------------------------------------------------------------

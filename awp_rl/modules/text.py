@@ -69,6 +69,12 @@ class T5TextEncoder(nn.Module):
         self.tokenizer = transformers.AutoTokenizer.from_pretrained(os.fspath(tok_dir), local_files_only=True)
         self.max_length = max_length
 
+    def train(self, mode: bool = True) -> "T5TextEncoder":
+        """The frozen encoder stays in eval mode (no dropout) whatever mode a parent module is put in."""
+        super().train(mode)
+        self.encoder.eval()
+        return self
+
     @property
     def dim(self) -> int:
         """Width D of the embeddings (T5-XXL / t5-11b: 1024)."""

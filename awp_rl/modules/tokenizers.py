@@ -85,7 +85,8 @@ class PixelPatchTokenizer(Tokenizer):
 
 
 def _block(cin: int, cout: int, stride: int) -> nn.Sequential:
-    return nn.Sequential(nn.Conv2d(cin, cout, 3, stride, 1), nn.GroupNorm(min(8, cout), cout), nn.SiLU())
+    groups = next(g for g in range(min(8, cout), 0, -1) if cout % g == 0)  # 8 where the width allows
+    return nn.Sequential(nn.Conv2d(cin, cout, 3, stride, 1), nn.GroupNorm(groups, cout), nn.SiLU())
 
 
 class ConvAutoencoderTokenizer(Tokenizer):

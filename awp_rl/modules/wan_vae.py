@@ -100,11 +100,19 @@ class WanVAETokenizer(Tokenizer):
         _check_vae(vae)
         self.vae = vae
         self.temporal_pad = temporal_pad
+        self.frozen = bool(freeze)
         if freeze:
             self.vae.eval().requires_grad_(False)
         # [16] each; not persistent: they are constants of the format, not learned state.
         self.register_buffer("latent_mean", torch.tensor(WAN21_LATENT_MEAN), persistent=False)
         self.register_buffer("latent_std", torch.tensor(WAN21_LATENT_STD), persistent=False)
+
+    def train(self, mode: bool = True) -> "WanVAETokenizer":
+        """A frozen VAE stays in eval mode whatever mode a parent module is put in."""
+        super().train(mode)
+        if self.frozen:
+            self.vae.eval()
+        return self
 
     def latent_frames(self, num_frames: int) -> int:
         """Number of latent frames ``encode`` returns for ``num_frames`` pixel frames."""

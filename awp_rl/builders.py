@@ -95,6 +95,22 @@ def _get(cfg: DictConfig, key: str, default: Any = None) -> Any:
     return default if value is None else value
 
 
+_ABSENT = object()
+
+
+def _get_or_null(cfg: DictConfig, key: str, default: Any) -> Any:
+    """Like :func:`_get` for a field whose ``null`` means "off": an explicit null stays ``None``,
+    the default applies only when the key is absent.
+
+    >>> _get_or_null(as_config({"train": {"grad_clip": None}}), "train.grad_clip", 1.0) is None
+    True
+    >>> _get_or_null(as_config({"train": {}}), "train.grad_clip", 1.0)
+    1.0
+    """
+    value = OmegaConf.select(cfg, key, default=_ABSENT)
+    return default if value is _ABSENT else value
+
+
 def _plain(value: Any) -> Any:
     """DictConfig / ListConfig -> dict / list (other values unchanged)."""
     if isinstance(value, (DictConfig,)) or OmegaConf.is_list(value):
@@ -306,8 +322,10 @@ def make_trained_tokenizer(cfg: Any, storage, *, dist_info=None, progress: bool 
     """:func:`make_tokenizer`, trained on the frames of ``storage`` when it is trainable
     (``tokenizer.train.steps`` > 0) and saved to ``<output_dir>/tokenizer.pt``.
 
-    A saved tokenizer of the same configuration, step count and dataset size is reused; under DDP
-    rank 0 trains it and the other ranks load it.
+    A saved tokenizer is reused only when its configuration, training settings (steps, batch size,
+    lr, seed, camera keys) and data (step count and a CRC of a few frames) match
+    (:func:`~awp_rl.training.fit_tokenizer`); otherwise it is retrained. Under DDP rank 0 trains it
+    and the other ranks load it.
     """
     from awp_rl.training import DistInfo, fit_tokenizer
 
@@ -473,6 +491,8 @@ def make_trainer(cfg: Any, policy, storage, *, dist_info=None, logger=None, loss
 
     Checkpoints go to ``<output_dir>/checkpoints`` (``train.checkpoint_every``); the EMA, clipping,
     bf16, compile and logging settings come from ``cfg.train``. ``loss`` defaults to :func:`make_loss`.
+    ``train.ema_decay`` / ``train.grad_clip`` default to 0.999 / 1.0 when absent; ``null`` (or 0)
+    disables the EMA / the clipping.
     """
     from awp_rl.training import DistInfo, Trainer
 
@@ -481,10 +501,11 @@ def make_trainer(cfg: Any, policy, storage, *, dist_info=None, logger=None, loss
     loss = loss if loss is not None else make_loss(cfg, policy)
     optimizer = make_optimizer(cfg, policy.parameters())
     steps = int(_get(cfg, "train.steps", 1000))
-    ema = _get(cfg, "train.ema_decay", 0.999)
+    ema = _get_or_null(cfg, "train.ema_decay", 0.999)
+    clip = _get_or_null(cfg, "train.grad_clip", 1.0)
     return Trainer(
         policy, loss, make_sampler(cfg, storage, rank=dist_info.rank), optimizer, steps=steps,
-        scheduler=make_scheduler(cfg, optimizer, steps), grad_clip=_get(cfg, "train.grad_clip", 1.0),
+        scheduler=make_scheduler(cfg, optimizer, steps), grad_clip=None if clip in (None, "none") else clip,
         ema_decay=None if ema in (None, 0, "none") else float(ema), bf16=bool(_get(cfg, "train.bf16", False)),
         log_every=int(_get(cfg, "train.log_every", 10)), checkpoint_every=int(_get(cfg, "train.checkpoint_every", 0)),
         checkpoint_dir=Path(_get(cfg, "output_dir", "outputs")) / "checkpoints", logger=logger,
@@ -583,6 +604,16 @@ def make_diffusion_baseline(cfg: Any, storage, *, progress: bool = False):
     return baseline
 
 
+def _n_action_steps(cfg: DictConfig) -> int:
+    """``eval.n_action_steps``: actions of each chunk executed before replanning (default half the
+    horizon, at least 1), shared by every row of the table.
+
+    >>> _n_action_steps(as_config({"model": {"horizons": {"horizon": 4, "frame_stride": 2}}}))
+    2
+    """
+    return int(_get(cfg, "eval.n_action_steps", max(1, _horizons(cfg).horizon // 2)))
+
+
 def make_methods(cfg: Any, policy, storage=None) -> dict[str, Any]:
     """The rows of the results table for a trained ``policy``: ``AWP``, for each
     ``eval.ablation_steps`` entry ``n`` an ``AWP (n steps)`` row (the sampling-steps ablation), and
@@ -618,7 +649,7 @@ def make_methods(cfg: Any, policy, storage=None) -> dict[str, Any]:
         if storage is None:
             raise ValueError("make_methods: the DiffusionActor baseline is trained on the demonstrations: pass storage")
         baseline = make_diffusion_baseline(cfg, storage, progress=bool(_get(cfg, "train.progress", False)))
-        n_act = int(_get(cfg, "eval.n_action_steps", 8))
+        n_act = _n_action_steps(cfg)  # as run_evaluation executes the other rows' chunks
         methods["DiffusionActor (low-dim)"] = Method("DiffusionActor (low-dim)", policy=baseline.chunk_actor(n_act))
     return methods
 
@@ -641,7 +672,6 @@ def run_evaluation(cfg: Any, methods: Mapping[str, Any], *, progress: bool = Tru
     from awp_rl.results import atomic_write_text, load_results
 
     cfg = as_config(cfg)
-    h = _horizons(cfg)
     demo_first = int(_get(cfg, "data.first_seed", 100_000))
     fingerprint = json.loads(json.dumps(dict(fingerprint or {}), default=str))
     completed, on_row, done = [], None, []
@@ -661,7 +691,7 @@ def run_evaluation(cfg: Any, methods: Mapping[str, Any], *, progress: bool = Tru
 
     return evaluate_suite(
         methods, make_domains(cfg), eval_seeds(cfg),
-        n_action_steps=int(_get(cfg, "eval.n_action_steps", max(1, h.horizon // 2))),
+        n_action_steps=_n_action_steps(cfg),
         max_steps=int(_get(cfg, "eval.max_steps", _get(cfg, "env.max_steps", 300))),
         num_envs=int(_get(cfg, "eval.num_envs", 1)), include_random=bool(_get(cfg, "eval.random_baseline", True)),
         progress=progress, demo_seeds=range(demo_first, demo_first + int(_get(cfg, "data.n_episodes", 40))),

@@ -14,7 +14,9 @@ run needs to continue exactly where it stopped: raw weights, optimiser, schedule
 the RNG states of every process. Under ``torchrun --nproc_per_node=N`` the loss module runs inside
 :class:`~torch.nn.parallel.DistributedDataParallel` (gloo on CPU, nccl on GPU): gradients are
 averaged, every replica keeps identical weights, and each process samples its own windows
-(``train.batch_size`` is per process). Only rank 0 logs and writes checkpoints.
+(``train.batch_size`` is per process) and its own modes, flow times and noise (ranks > 0 reseed
+the global RNG, and a loss generator, from their rank; rank 0 keeps the stream of a single-process
+run). Only rank 0 logs and writes checkpoints.
 """
 from __future__ import annotations
 
@@ -61,7 +63,7 @@ def init_distributed(backend: str | None = None, device: str | None = None) -> D
 
     Without torchrun (or with one process) nothing is initialised. The backend defaults to
     ``nccl`` when CUDA is available and ``gloo`` otherwise; each process takes the GPU of its
-    ``LOCAL_RANK``.
+    ``LOCAL_RANK`` (also for ``device="cuda"`` without an index; an explicit ``cuda:<i>`` is kept).
 
     >>> init_distributed().world_size  # a plain python process
     1
@@ -71,6 +73,8 @@ def init_distributed(backend: str | None = None, device: str | None = None) -> D
     use_cuda = torch.cuda.is_available() and device != "cpu"
     dev = torch.device(device) if device not in (None, "auto") else (
         torch.device("cuda", local_rank) if use_cuda else torch.device("cpu"))
+    if world > 1 and dev.type == "cuda" and dev.index is None:  # a bare "cuda": this process' GPU
+        dev = torch.device("cuda", local_rank)
     if world <= 1:
         return DistInfo(device=dev)
     if not dist.is_initialized():
@@ -145,7 +149,7 @@ class Trainer:
     Keyword Args:
         steps: total optimisation steps (a resumed run continues up to this).
         scheduler: an lr scheduler stepped once per step (e.g. :func:`awp_rl.builders.make_scheduler`).
-        grad_clip: max global gradient norm (``None`` or 0: no clipping).
+        grad_clip: max global gradient norm (``None`` or 0: no clipping; negative is refused).
         ema_decay: EMA decay (with warm-up, :func:`ema_with_warmup`); ``None`` disables the EMA.
         bf16: run the forward pass under ``torch.autocast(dtype=bfloat16)`` (on CPUs with AMX,
             faster for the larger presets; slower for ``tiny``, whose matmuls are too small).
@@ -190,6 +194,8 @@ class Trainer:
             raise ValueError(f"Trainer: log_every must be >= 1, got {log_every}")
         if int(checkpoint_every) < 0:
             raise ValueError(f"Trainer: checkpoint_every must be >= 0, got {checkpoint_every}")
+        if grad_clip is not None and not float(grad_clip) >= 0:  # also NaN; a negative norm flips the gradients
+            raise ValueError(f"Trainer: grad_clip must be >= 0 (None or 0: no clipping), got {grad_clip}")
         if compile:
             split = getattr(loss_module, "mode_split", "exact")
             p_action = getattr(loss_module, "p_action", 1.0)
@@ -232,6 +238,19 @@ class Trainer:
             self.ema.requires_grad_(False)
         if compile:  # after the EMA's deep copy, which keeps eager blocks
             policy.compile_blocks()
+        if self.dist.world_size > 1 and self.dist.rank > 0:
+            self._reseed_rank()
+
+    def _reseed_rank(self) -> None:
+        """Ranks > 0: own streams of modes, flow times and noise (the global RNG, and the loss'
+        generator if it has one, were seeded alike in every process). The model is built by now,
+        so the replicas still start identical; rank 0 (and a single process) keeps its stream, and
+        :meth:`resume` restores every rank's saved state over this."""
+        rank = self.dist.rank
+        torch.manual_seed(hash((torch.initial_seed(), rank)) % 2**63)
+        loss_gen = getattr(self.loss_module, "generator", None)
+        if isinstance(loss_gen, torch.Generator):
+            loss_gen.manual_seed(hash((loss_gen.initial_seed(), rank)) % 2**63)
 
     # -- the policy to evaluate ----------------------------------------------------------------
     @property
@@ -403,6 +422,13 @@ class Trainer:
             self._set_rng_state(rngs[rank])
         else:  # resumed with another number of processes: fresh, distinct streams per rank
             torch.manual_seed(hash((state["step"], rank)) % 2**31)
+            # the sampler (and a loss generator) too, or they would replay their construction seed's windows
+            gen = getattr(self.sampler, "generator", None)
+            if isinstance(gen, torch.Generator):
+                gen.manual_seed(hash((state["step"], rank, 1)) % 2**31)
+            loss_gen = getattr(self.loss_module, "generator", None)
+            if isinstance(loss_gen, torch.Generator):
+                loss_gen.manual_seed(hash((state["step"], rank, 2)) % 2**31)
         self.step = int(state["step"])
         _truncate_csv_logs(self.logger, self.step)
         return True
@@ -472,25 +498,58 @@ def train_tokenizer(tokenizer, storage, *, steps: int, batch_size: int = 64, lr:
     return losses
 
 
+def _tokenizer_train_settings(kwargs: dict) -> dict:
+    """What :func:`train_tokenizer` trains with (its defaults filled in), as plain values."""
+    import inspect
+
+    params = inspect.signature(train_tokenizer).parameters
+    get = lambda name: kwargs.get(name, params[name].default)  # noqa: E731
+    return {"batch_size": int(get("batch_size")), "lr": float(get("lr")), "keys": [str(k) for k in get("keys")],
+            "seed": int(get("seed")), "calibration_frames": int(get("calibration_frames"))}
+
+
+def _frames_fingerprint(storage, keys: Sequence[str], n: int = 8) -> dict:
+    """A cheap fingerprint of the frames a tokenizer trains on: the step count and a CRC-32 of
+    ``n`` evenly spaced frames of every present key (other data of the same size differs)."""
+    import zlib
+
+    from awp_rl.data.storage import storage_data
+
+    data = storage_data(storage)
+    total = int(data.batch_size[0])
+    idx = torch.linspace(0, total - 1, min(n, total)).round().long().unique()
+    crc = 0
+    for key in keys:
+        if key in data.keys():
+            frames = torch.as_tensor(data.get(key)[idx]).detach().cpu().contiguous()
+            crc = zlib.crc32(frames.numpy().tobytes(), crc)
+    return {"n_steps": total, "frames_crc32": crc}
+
+
 def fit_tokenizer(tokenizer, storage, path: str | os.PathLike, *, steps: int, resume: bool = True,
                   **kwargs) -> tuple[Any, dict]:
     """Train ``tokenizer`` (if trainable) and save it to ``path`` atomically; with ``resume`` and
-    a saved tokenizer of the same configuration at ``path``, load that one instead.
+    a tokenizer saved at ``path`` with the same configuration, training settings (``steps``,
+    ``batch_size``, ``lr``, ``seed``, ``keys``, ``calibration_frames``) and data (the step count
+    and a CRC of a few frames), load that one instead; otherwise retrain and replace it.
 
     Returns ``(tokenizer, info)``; ``info`` has ``trained`` / ``loaded`` and the final loss.
     """
     if not getattr(tokenizer, "trainable", False) or int(steps) == 0:
         return tokenizer, {"trained": False, "loaded": False}
     path = Path(path)
+    settings = _tokenizer_train_settings(kwargs)
+    data = _frames_fingerprint(storage, settings["keys"])
     if resume and path.is_file():
         saved = torch.load(path, map_location="cpu", weights_only=True)
-        if saved.get("config") == tokenizer.config() and saved.get("steps") == int(steps):
+        if (saved.get("config") == tokenizer.config() and saved.get("steps") == int(steps)
+                and saved.get("train") == settings and saved.get("data") == data):
             tokenizer.load_state_dict(saved["state_dict"])
             tokenizer.requires_grad_(False)
             return tokenizer, {"trained": False, "loaded": True, "final_loss": saved.get("final_loss")}
     losses = train_tokenizer(tokenizer, storage, steps=int(steps), **kwargs)
-    atomic_torch_save({"config": tokenizer.config(), "steps": int(steps), "state_dict": tokenizer.state_dict(),
-                       "final_loss": losses[-1]}, path)
+    atomic_torch_save({"config": tokenizer.config(), "steps": int(steps), "train": settings, "data": data,
+                       "state_dict": tokenizer.state_dict(), "final_loss": losses[-1]}, path)
     return tokenizer, {"trained": True, "loaded": False, "final_loss": losses[-1]}
 
 

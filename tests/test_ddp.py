@@ -84,5 +84,76 @@ def test_pusht_recipe_under_torchrun(tmp_path):
     assert meta["train"]["world_size"] == 2 and meta["train"]["steps"] == 3
 
 
+
+def _record_draws(out: Path, info=None) -> list:
+    """The flow times and modes the loss draws in 2 steps of the builders' trainer (``info``: DDP rank)."""
+    sys.path.insert(0, str(Path(__file__).parent))
+    from test_training import _cfg, _storage
+
+    from awp_rl import builders as B
+
+    cfg = _cfg(**{"train.steps": 2, "output_dir": str(out), "train.progress": "false"})
+    storage = _storage()
+    policy = B.make_policy(cfg, normalizers=B.make_normalizers(cfg, storage))
+    trainer = B.make_trainer(cfg, policy, storage, dist_info=info)
+    loss, draws = trainer.loss_module, []
+    for name in ("sample_time", "sample_modes"):
+        setattr(loss, name, lambda *args, _fn=getattr(loss, name): draws.append(_fn(*args)) or draws[-1])
+    trainer.train()
+    return draws
+
+
+def _draws_worker(out: Path) -> None:
+    torch.set_num_threads(1)
+    from awp_rl.training import init_distributed
+
+    info = init_distributed()
+    torch.save(_record_draws(out, info), out / f"draws{info.rank}.pt")
+    torch.distributed.destroy_process_group()
+
+
+def test_ranks_draw_their_own_modes_and_flow_times(tmp_path):
+    """Under DDP each rank draws its own modes, flow times (and noise) — the global RNG was seeded alike on
+    every rank — while rank 0 draws exactly what a single-process run draws."""
+    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(Path(__file__).parents[1]))
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", "--master_port=0",
+           "--rdzv_backend=c10d", "--rdzv_endpoint=localhost:0", __file__, str(tmp_path), "draws"]
+    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=240)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    rank0, rank1 = torch.load(tmp_path / "draws0.pt"), torch.load(tmp_path / "draws1.pt")
+    assert len(rank0) >= 4 and len(rank1) >= 4  # modes, then the times of each mode's half, per step
+    assert not torch.equal(rank0[0], rank1[0])  # the first step's modes
+    assert not all(a.shape == b.shape and torch.equal(a, b) for a, b in zip(rank0, rank1))
+    torch.set_num_threads(1)
+    single = _record_draws(tmp_path / "single")
+    assert len(single) == len(rank0) and all(torch.equal(a, b) for a, b in zip(single, rank0))
+
+
+def test_bare_cuda_device_takes_the_local_rank(monkeypatch):
+    """init_distributed(device="cuda") under torchrun uses the GPU of LOCAL_RANK (set_device got a bare "cuda");
+    a single process keeps "cuda" as given. Mocked: no GPU or process group needed."""
+    import torch.distributed as dist
+
+    from awp_rl import training as T
+
+    calls = []
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(torch.cuda, "set_device", lambda d: calls.append(torch.device(d)))
+    monkeypatch.setattr(dist, "is_initialized", lambda: False)
+    monkeypatch.setattr(dist, "init_process_group", lambda backend: calls.append(backend))
+    monkeypatch.setattr(dist, "get_rank", lambda: 1)
+    monkeypatch.setattr(dist, "get_world_size", lambda: 2)
+    monkeypatch.setenv("WORLD_SIZE", "2")
+    monkeypatch.setenv("RANK", "1")
+    monkeypatch.setenv("LOCAL_RANK", "1")
+    for device in ("cuda", "auto"):
+        calls.clear()
+        assert T.init_distributed(device=device).device == torch.device("cuda", 1), device
+        assert calls == [torch.device("cuda", 1), "nccl"], device
+    assert T.init_distributed(device="cuda:0").device == torch.device("cuda", 0)  # an explicit index is kept
+    monkeypatch.setenv("WORLD_SIZE", "1")
+    assert T.init_distributed(device="cuda").device == torch.device("cuda")
+
+
 if __name__ == "__main__":
-    _worker(Path(sys.argv[1]))
+    (_draws_worker if sys.argv[2:] == ["draws"] else _worker)(Path(sys.argv[1]))

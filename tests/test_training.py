@@ -288,5 +288,94 @@ def test_tokenizer_training_lowers_reconstruction_and_is_cached(tmp_path):
     tok2, info = fit_tokenizer(tok2, storage, path, steps=3, batch_size=4, progress=False)
     assert info["trained"] and path.is_file()
     tok3 = ConvAutoencoderTokenizer(latent_channels=4, downsample=4, base_channels=8)
-    tok3, info = fit_tokenizer(tok3, storage, path, steps=3, progress=False)
+    tok3, info = fit_tokenizer(tok3, storage, path, steps=3, batch_size=4, progress=False)
     assert info["loaded"] and torch.equal(tok3.encoder[0][0].weight, tok2.encoder[0][0].weight)
+
+
+# ------------------------------------------------------------------------- review fixes (train)
+def test_make_trainer_null_disables_ema_and_clipping(tmp_path):
+    """``train.ema_decay: null`` / ``train.grad_clip: null`` disable the EMA / clipping (as the Trainer
+    documents None); the defaults 0.999 / 1.0 apply only when the keys are absent."""
+    storage = _storage()
+    for over, ema, clip in (({"train.ema_decay": None, "train.grad_clip": None}, False, None), ({}, True, 1.0)):
+        cfg = _cfg(**{"output_dir": str(tmp_path)})
+        for k, v in over.items():
+            OmegaConf.update(cfg, k, v)
+        policy = B.make_policy(cfg, normalizers=B.make_normalizers(cfg, storage))
+        trainer = B.make_trainer(cfg, policy, storage)
+        assert (trainer.ema is not None) is ema and trainer.grad_clip == clip, over
+
+
+def test_trainer_refuses_a_negative_grad_clip():
+    """A negative (or NaN) grad_clip would scale the gradients by a negative factor: refused by value."""
+    policy = B.make_policy(_cfg())
+    opt = B.make_optimizer(_cfg(), policy.parameters())
+    for clip in (-1.0, float("nan")):
+        with pytest.raises(ValueError, match=rf"grad_clip must be >= 0.*got {clip}"):
+            Trainer(policy, B.make_loss(_cfg(), policy), None, opt, steps=1, grad_clip=clip)
+    assert Trainer(policy, B.make_loss(_cfg(), policy), None, opt, steps=1, grad_clip=0).grad_clip is None
+
+
+def test_resume_with_another_world_size_reseeds_the_sampler_and_loss_generators(tmp_path):
+    """Resuming a checkpoint of another world size draws fresh windows (not the run's first ones again)
+    and reseeds a loss generator too, not only the global RNG."""
+    from awp_rl.checkpoint import read_checkpoint, save_checkpoint
+
+    storage = _storage()
+    cfg = _cfg(**{"train.steps": 6})
+    first = _trainer(cfg, storage, tmp_path, steps=3)
+    seen, sample = [], first.sampler.sample
+    first.sampler.sample = lambda: seen.append(sample()) or seen[-1]
+    first.train()
+    payload = read_checkpoint(tmp_path / "ckpt" / "last.pt")  # as if written by 2 processes
+    state = payload["extra"]["trainer"]
+    state["rng"], state["world_size"] = state["rng"] * 2, 2
+    save_checkpoint(tmp_path / "ckpt" / "last.pt", first.eval_policy, extra=payload["extra"])
+    second = _trainer(cfg, storage, tmp_path)
+    second.loss_module.generator = torch.Generator().manual_seed(5)
+    assert second.resume() and second.step == 3
+    assert not torch.equal(second.sampler.sample()["state"], seen[0]["state"])
+    assert not torch.equal(second.loss_module.generator.get_state(), torch.Generator().manual_seed(5).get_state())
+
+
+def test_tokenizer_cache_needs_the_same_training_settings_and_data(tmp_path):
+    """A cached tokenizer is reused only with the same lr, batch size, seed, keys and data (step count and a
+    CRC of a few frames); any other one retrains. Through make_trained_tokenizer: other frames of the same size."""
+    def storage(value):
+        pixels = torch.full((32, 3, 16, 16), value, dtype=torch.uint8)
+        return TensorStorage(TensorDict({"pixels": pixels, "episode": torch.zeros(32, dtype=torch.long)}, [32]))
+
+    def tok():
+        torch.manual_seed(0)
+        return ConvAutoencoderTokenizer(latent_channels=4, downsample=4, base_channels=8)
+
+    path, data = tmp_path / "tok.pt", storage(0)
+    base = {"steps": 2, "batch_size": 4, "lr": 1e-3, "seed": 0, "keys": ("pixels",), "progress": False}
+    assert fit_tokenizer(tok(), data, path, **base)[1]["trained"]
+    assert fit_tokenizer(tok(), data, path, **base)[1]["loaded"]
+    for over in ({"lr": 0.5}, {"batch_size": 8}, {"seed": 7}, {"keys": ("pixels", "pixels_wrist")}):
+        assert fit_tokenizer(tok(), data, path, **{**base, **over})[1]["trained"], over
+        assert fit_tokenizer(tok(), data, path, **base)[1]["trained"]  # back to base: retrained again
+    assert fit_tokenizer(tok(), storage(255), path, **base)[1]["trained"]  # same size, other frames
+    cfg = {"seed": 0, "output_dir": str(tmp_path / "run"), "env": {"name": "pusht"},
+           "tokenizer": {"kind": "conv_autoencoder", "latent_channels": 4, "downsample": 4, "base_channels": 8,
+                         "train": {"steps": 2, "batch_size": 4}}}
+    t1 = B.make_trained_tokenizer(cfg, storage(0), progress=False)
+    t2 = B.make_trained_tokenizer(cfg, storage(255), progress=False)
+    assert not torch.equal(t1.latent_mean, t2.latent_mean)
+
+
+def test_diffusion_actor_replans_like_the_other_rows_without_n_action_steps(monkeypatch):
+    """With eval.n_action_steps unset, the DiffusionActor row and run_evaluation share one default,
+    max(1, horizon // 2) (it was 8 for the baseline: another replan cadence, and horizon < 8 raised)."""
+    import awp_rl.evaluation as E
+
+    cfg = _cfg(**{"model.horizons.horizon": 4, "model.horizons.frame_stride": 2, "env.block_pose_in_state": True,
+                  "baselines.diffusion_actor.enabled": True, "baselines.diffusion_actor.steps": 1,
+                  "baselines.diffusion_actor.num_steps": 2, "baselines.diffusion_actor.hidden": 8,
+                  "baselines.diffusion_actor.depth": 1})
+    methods = B.make_methods(cfg, policy=object(), storage=_storage())
+    passed = {}
+    monkeypatch.setattr(E, "evaluate_suite", lambda *args, **kwargs: passed.update(kwargs) or [])
+    B.run_evaluation(cfg, methods, progress=False)
+    assert methods["DiffusionActor (low-dim)"].policy.replan_interval == passed["n_action_steps"] == 2

@@ -612,3 +612,26 @@ def test_discrepancy_rejects_imagined_and_real_of_different_shapes(monkeypatch, 
     shapes = {"latents": r"\(1, 1, 1, 48, 4, 4\).*\(1, 1, 2, 48, 4, 4\)", "force": r"\(1, 1, 6\).*\(1, 8, 6\)"}
     with pytest.raises(ValueError, match=shapes[key]):
         hook.discrepancy(window)
+
+
+def test_a_refused_batch_leaves_the_online_buffer_as_it_was():
+    """A batch the storage refuses (another action width) changes nothing: the next valid batch gives
+    each window once, at its own steps (the refused batch's sample points used to take the next
+    batch's positions: windows came twice, or a shorter batch raised IndexError)."""
+
+    def batch(first, n, adim=2, init=False):
+        steps = torch.arange(first, first + n, dtype=torch.float32)
+        is_init = torch.zeros(n, 1, dtype=torch.bool)
+        is_init[0] = init
+        return TensorDict({"state": steps[:, None].repeat(1, 2), "action": steps[:, None].repeat(1, adim),
+                           "is_init": is_init, ("next", "done"): torch.zeros(n, 1, dtype=torch.bool)}, batch_size=[n])
+
+    buf = OnlineTransitionBuffer(history=2, horizon=4, views=(), state_key="state", capacity=64, sample_every=4)
+    assert len(buf.extend(batch(0, 8, init=True))) == 2  # centred on steps 0 and 4
+    before = (buf.steps, buf.episode, buf.pending)
+    with pytest.raises(RuntimeError):
+        buf.extend(batch(8, 8, adim=3))
+    assert (buf.steps, buf.episode, buf.pending) == before
+    centres = [int(w["state"][0, -1, 0]) for w in buf.extend(batch(8, 2))]
+    centres += [int(w["state"][0, -1, 0]) for w in buf.extend(batch(10, 10))]
+    assert centres == [8, 12, 16]

@@ -119,3 +119,31 @@ def test_score_key_scores_by_that_entry():
     by_reward = run_adaol_protocol(policy, factory, **kwargs).trials[0]
     by_score = run_adaol_protocol(policy, factory, score_key="coverage", **kwargs).trials[0]
     assert by_score.score == pytest.approx(by_reward.score + 10.0)
+
+
+def test_success_comes_from_the_steps_and_a_failing_close_restores_the_mode():
+    """A trial's success is read from its steps, as ``evaluate_policy`` reads it (a scene that starts
+    inside the goal does not count by itself); and when ``hook.close()`` raises, the policy still gets
+    its train/eval mode back."""
+    from awp_rl.collectors.adaol import AdaOLHook
+    from awp_rl.evaluation import evaluate_policy
+
+    seed = next(s for s in range(2000) if bool(make_square_env("B", seed=s).reset()["is_success"]))
+    policy = _square_policy()
+    hook = AdaOLHook(policy, **HOOK)
+    factory = lambda s: make_square_env("B", seed=s, max_steps=100)  # noqa: E731
+    result = run_adaol_protocol(policy, factory, trials=1, adapt_trials=0, seeds=[seed], n_action_steps=4,
+                                max_steps=4, hook=hook)
+    (trial,) = result.trials
+    reference = evaluate_policy(policy, factory, [seed], n_action_steps=4, max_steps=4)
+    assert trial.success == reference.episodes[0].success
+
+    def failing_close():
+        raise RuntimeError("worker failed")
+
+    policy.train()
+    hook.close = failing_close
+    with pytest.raises(RuntimeError, match="worker failed"):
+        run_adaol_protocol(policy, lambda s: make_square_env("B", seed=s), trials=1, adapt_trials=0, seeds=[3],
+                           n_action_steps=4, max_steps=4, hook=hook)
+    assert policy.training

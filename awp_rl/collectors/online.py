@@ -159,28 +159,30 @@ class OnlineTransitionBuffer:
         counter = counter.reshape(n) if counter is not None else None
         episode = torch.empty(n, dtype=torch.int64)
         points = []
-        for i in range(n):
-            if self._episode_done or bool(init[i]):
-                if not self._episode_done:  # an init without a done: the previous episode stops here
+        saved = (self.episode, self._episode_start, self._episode_done, set(self._ended))
+        try:  # the bookkeeping holds only once the steps are stored: a refused batch leaves no trace
+            for i in range(n):
+                if self._episode_done or bool(init[i]):
+                    if not self._episode_done:  # an init without a done: the previous episode stops here
+                        self._ended.add(self.episode)
+                    self.episode += 1
+                    self._episode_start = self.steps + i
+                    self._episode_done = False
+                episode[i] = self.episode
+                rel = self.steps + i - self._episode_start
+                if self._is_point(rel, None if counter is None else int(counter[i])):
+                    points.append((self.steps + i, self.episode))
+                if bool(done[i]):
+                    self._episode_done = True
                     self._ended.add(self.episode)
-                self.episode += 1
-                self._episode_start = self.steps + i
-                self._episode_done = False
-            episode[i] = self.episode
-            rel = self.steps + i - self._episode_start
-            if self._is_point(rel, None if counter is None else int(counter[i])):
-                points.append((self.steps + i, self.episode))
-            if bool(done[i]):
-                self._episode_done = True
-                self._ended.add(self.episode)
-        self._pending.extend(_Pending(g, e, -1) for g, e in points)
-        steps.set("episode", episode)
-        positions = self.buffer.extend(steps)
+            steps.set("episode", episode)
+            positions = self.buffer.extend(steps)
+        except BaseException:
+            self.episode, self._episode_start, self._episode_done, self._ended = saved
+            raise
         first = self.steps
         self.steps += n
-        for p in self._pending:
-            if p.position < 0:
-                p.position = int(positions[p.step - first])
+        self._pending.extend(_Pending(g, e, int(positions[g - first])) for g, e in points)
         return self._ready()
 
     def end_episode(self) -> list[TensorDictBase]:

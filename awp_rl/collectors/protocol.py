@@ -148,7 +148,8 @@ def _run_trial(env: EnvBase, actor, hook: AdaOLHook, n_action_steps: int, max_st
                success_key: NestedKey, score_key: NestedKey | None = None) -> dict[str, Any]:
     td = env.reset()
     chunk: list[TensorDictBase] = []
-    score, total, success, steps = -math.inf, 0.0, bool(td.get(success_key, torch.zeros(1)).any()), 0
+    # success, like the score, is read from the steps taken (as evaluate_policy does), not from the reset
+    score, total, success, steps = -math.inf, 0.0, False, 0
     start = len(hook.history)
     for _ in range(max_steps):
         td = env.step(actor(td))
@@ -250,7 +251,9 @@ def run_adaol_protocol(policy: AdaWorldPolicy, env_factory: Callable[[int], EnvB
             if progress is not None:
                 progress(record)
     finally:
-        hook.close()  # background mode: nothing left in flight, the worker thread stopped
-        policy.train(was_training)
+        try:
+            hook.close()  # background mode: nothing left in flight, the worker thread stopped
+        finally:
+            policy.train(was_training)
     result.info["counters"] = dict(hook.counters)
     return result

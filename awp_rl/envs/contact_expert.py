@@ -46,6 +46,10 @@ class ContactExpert(TensorDictModuleBase):
         force_feedback: if ``False``, a position-only baseline (fixed pressing depth).
         max_passes: strokes along the row (alternating direction) before lifting.
 
+    The expert keeps its phase, tare and command across steps and starts over when the env shows
+    a new wipe path (a new episode's seed); call :meth:`reset` before replaying an episode of the
+    same seed, or the replay continues from the previous episode's phase.
+
     >>> from awp_rl.envs.contact import make_contact_env
     >>> env = make_contact_env(render=False, seed=0)
     >>> td = env.rollout(200, ContactExpert())

@@ -187,3 +187,17 @@ def test_script_trains_on_fake_data(tmp_path):
     assert out.returncode == 0, out.stderr[-3000:]
     assert (tmp_path / "out" / "checkpoints" / "last.pt").is_file() and (tmp_path / "out" / "config.json").is_file()
     assert "[train]" in out.stdout
+
+
+def test_the_data_cache_follows_the_key_map_and_the_wrist_camera_setting(tmp_path):
+    """The converted dataset is reused only with the column map it was converted with (another
+    ``data.key_map`` in the same output_dir used to train on the old columns), and
+    ``env.wrist_camera=null`` leaves ``pixels_wrist`` out of the policy's views."""
+    recipe = _recipe()
+    ds = _write_fake_libero(tmp_path / "ds")
+    base = [f"data.path={ds}", f"output_dir={tmp_path / 'out'}", *TINY]
+    views = lambda cfg, **kw: recipe.data_dims(recipe.load_libero_data(cfg, progress=False), **kw)["views"]  # noqa: E731
+    assert views(_cfg(*base)) == ("pixels", "pixels_wrist")
+    assert views(_cfg(*base, "+data.key_map={observation.images.wrist_image: null}")) == ("pixels",)
+    assert views(_cfg(*base)) == ("pixels", "pixels_wrist")  # converted again, not the cache of the run before
+    assert views(_cfg(*base), wrist_camera=False) == ("pixels",)

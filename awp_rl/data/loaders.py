@@ -203,6 +203,11 @@ def _default_key(column: str, cameras: list[str]) -> NestedKey:
     return column.replace(".", "_")
 
 
+def _plain_key_map(key_map: Mapping[str, NestedKey | None] | None) -> dict:
+    """``key_map`` as it reads back from ``meta.json`` (nested keys as lists)."""
+    return {str(c): (list(k) if isinstance(k, tuple) else k) for c, k in (key_map or {}).items()}
+
+
 def _check_unique_keys(mapping: Mapping[str, NestedKey | None]) -> None:
     """Raise if two columns map to one key (the second would overwrite the first)."""
     columns: dict[NestedKey, str] = {}
@@ -398,5 +403,6 @@ def load_lerobot(
                     td.set(key, td.get(key).to(torch.int64))
             yield _finish_steps(td, [k for k in obs_keys if k in td.keys(include_nested=True)], next_obs)
 
-    metadata = {"source": "lerobot", "origin": str(root), "codebase_version": version, "fps": info.get("fps")}
+    metadata = {"source": "lerobot", "origin": str(root), "codebase_version": version, "fps": info.get("fps"),
+                "key_map": _plain_key_map(key_map), "next_obs": bool(next_obs)}
     return _store(chunks(), n_steps, out_dir, metadata, overwrite)

@@ -101,21 +101,23 @@ def check_requirements(cfg: DictConfig) -> None:
 # ---------------------------------------------------------------------------------------------
 def load_libero_data(cfg: DictConfig, progress: bool = True) -> TensorStorage:
     """The LeRobot dataset as memory-mapped steps under ``data.cache_dir`` (converted once, then reopened)."""
-    from awp_rl.data.loaders import load_lerobot
+    from awp_rl.data.loaders import _plain_key_map, load_lerobot
     from awp_rl.data.storage import read_metadata, read_steps
 
     cache = Path(cfg.data.cache_dir or Path(cfg.output_dir) / "data")
-    if cache.exists():
-        meta = read_metadata(cache)
-        if meta.get("origin") == str(Path(cfg.data.path)):
-            return read_steps(cache)
     key_map = OmegaConf.to_container(cfg.data.key_map, resolve=True) or {}
+    if cache.exists():  # reused only when converted from the same folder with the same column map
+        meta = read_metadata(cache)
+        if (meta.get("origin") == str(Path(cfg.data.path)) and meta.get("key_map") == _plain_key_map(key_map)
+                and meta.get("next_obs") is False):
+            return read_steps(cache)
     # futures are read from "pixels" by the window sampler: no ("next", obs) copies (half the disk)
     return load_lerobot(cfg.data.path, cache, key_map=key_map, next_obs=False, progress=progress, overwrite=True)
 
 
-def data_dims(storage) -> dict:
-    """Action / state sizes and the cameras of the stored steps."""
+def data_dims(storage, wrist_camera: bool = True) -> dict:
+    """Action / state sizes and the cameras of the stored steps (without ``pixels_wrist`` when the
+    run has no wrist camera, ``env.wrist_camera=null``: the policy must read only what the env renders)."""
     from awp_rl.data.storage import storage_data
 
     data = storage_data(storage)
@@ -125,7 +127,7 @@ def data_dims(storage) -> dict:
         raise KeyError(f"the LIBERO dataset has no {missing} after loading (keys: {sorted(map(str, keys))}); "
                        "map its columns with data.key_map")
     return {"action_dim": int(data.get("action").shape[-1]), "state_dim": int(data.get("state").shape[-1]),
-            "views": tuple(v for v in VIEWS if v in keys),
+            "views": tuple(v for v in VIEWS if v in keys and (wrist_camera or v != "pixels_wrist")),
             "image_hw": tuple(data.get("pixels").shape[-2:])}
 
 
@@ -379,7 +381,7 @@ def main(cfg: DictConfig) -> None:
     (out / "config.json").write_text(json.dumps(OmegaConf.to_container(cfg, resolve=True), indent=1, default=str))
 
     storage = load_libero_data(cfg)
-    dims = data_dims(storage)
+    dims = data_dims(storage, wrist_camera=cfg.env.wrist_camera is not None)
     text = load_task_text(cfg)
     tasks = _task_strings(Path(cfg.data.path)) if text is not None else None
     print(f"[data] {len(storage)} steps, action {dims['action_dim']}, state {dims['state_dim']}, "

@@ -181,9 +181,10 @@ def make_policy(preset: str = "small", *, image_size: int = 64, patch: int = 8, 
                 frame_stride: int | None = None, with_force: bool = False, known_attends_known: bool = False,
                 num_steps: int = 10, seed: int = 0, fusion: str = "mmsa", dtype: torch.dtype | None = None,
                 depth: int | None = None, with_world_model: bool = True, with_action: bool = True):
-    """An :class:`~awp_rl.modules.AdaWorldPolicy` of a preset with the PushT recipe's defaults
-    (``recipes/pusht/config.yaml``: 64² frames, pixel-patch tokenizer of patch 8, T_c 2, T_a 16,
-    T_f 2, k 4), any of them overridable; ``depth`` keeps only that many blocks per stream (a
+    """An :class:`~awp_rl.modules.AdaWorldPolicy` of a preset with the PushT recipe's layout
+    (``recipes/pusht/config.yaml``: pixel-patch tokenizer of patch 8, T_c 2, T_a 16, T_f 2, k 4) at
+    the ``small`` preset's 64² frames (the main job renders 32², ``small`` imagines T_f 4), any of
+    them overridable; ``depth`` keeps only that many blocks per stream (a
     slice of a wide preset, e.g. ``paper`` with 2 blocks)."""
     from dataclasses import replace
 

@@ -18,8 +18,8 @@ Three models per row, with identical weights:
     bf16 weights, both passes compiled with the weights folded in (Inductor ``freezing``) and
     ``max_autotune`` (its own bf16 whatever the row's dtype).
 
-Shapes are the PushT recipe's (64² frames, pixel-patch tokenizer of patch 8: 16 world-model tokens
-per frame, action horizon 16); ``--histories`` sets T_c (the recipe uses 2; the paper's PushT 5).
+Shapes are the PushT recipe's layout at the ``small`` preset's 64² frames (pixel-patch tokenizer of
+patch 8: 16 world-model tokens per frame, action horizon 16; the main job renders 32²); ``--histories`` sets T_c (the recipe uses 2; the paper's PushT 5).
 Control rate = ``--n-action-steps`` executed actions per chunk / latency (the recipe executes 8 of
 the 16 planned actions, then replans), ignoring the env's own step time.
 """

@@ -459,7 +459,7 @@ def evaluate_policy(policy, env_factory: EnvFactory, seeds: Iterable[int], *, n_
                 torch.set_num_threads(threads)
     meta = {"n_action_steps": n_action_steps, "max_steps": int(max_steps), "num_envs": int(num_envs)}
     if awp:
-        meta["num_steps"] = int(num_steps or policy.num_steps)
+        meta["num_steps"] = int(policy.num_steps if num_steps is None else num_steps)
     return EvalResult.from_episodes(episodes, time.perf_counter() - start, **meta, **info)
 
 
@@ -467,7 +467,8 @@ def _check_info(info: Mapping[str, Any], function: Callable) -> None:
     """Free-form ``**info`` metadata must not be a misspelt keyword (it would be stored and ignored)."""
     params = [name for name in inspect.signature(function).parameters if name != "info"]
     for key in info:
-        close = difflib.get_close_matches(key, params, n=1, cutoff=0.8)
+        # 0.9: one slip in a longer name (scor_key, num_env); not a plausible key of its own (seed, progress_bar)
+        close = difflib.get_close_matches(key, params, n=1, cutoff=0.9)
         if close:
             raise TypeError(f"{function.__name__}() got an unexpected keyword argument {key!r} "
                             f"(did you mean {close[0]!r}?); other keywords are stored in EvalResult.info")
@@ -602,7 +603,7 @@ def adaol_method(policy, name: str = "AWP(ol)", *, adapt_trials: int | None = No
                                  success_key=success_key, score_key=score_key, domain=domain, **kwargs)
         return protocol_to_eval_result(out, time.perf_counter() - start, method=method, domain=domain,
                                        n_action_steps=int(n_action_steps), max_steps=int(max_steps),
-                                       num_steps=int(num_steps or policy.num_steps), adapt_trials=n_adapt)
+                                       num_steps=int(policy.num_steps if num_steps is None else num_steps), adapt_trials=n_adapt)
 
     return Method(name, evaluate=evaluate)
 

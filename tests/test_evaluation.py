@@ -370,5 +370,6 @@ def test_misspelt_keys_and_a_step_limit_beyond_the_envs_are_refused():
         evaluate_random(_state_env, [0], max_steps=3, num_env=2)
     with pytest.raises(ValueError, match="max_steps=320 exceeds the env's own step limit of 300"):
         evaluate_policy(_TowardsCentre(), _state_env, [0], n_action_steps=None, max_steps=320)
-    ok = evaluate_policy(_TowardsCentre(), _state_env, [0], n_action_steps=None, max_steps=3, domain="original")
-    assert ok.info["domain"] == "original" and ok.n_episodes == 1
+    ok = evaluate_policy(_TowardsCentre(), _state_env, [0], n_action_steps=None, max_steps=3, domain="original",
+                         seed=3)  # metadata of its own, near no parameter but "seeds"
+    assert ok.info["domain"] == "original" and ok.info["seed"] == 3 and ok.n_episodes == 1

@@ -173,7 +173,7 @@ class WindowSampler:
                 f"the storage has no trajectory key {self.traj_key!r}; available keys: "
                 f"{sorted(map(str, data.keys(include_nested=True, leaves_only=True)))}"
             )
-        if getattr(storage, "_last_cursor_index", None) is None:
+        if hasattr(type(storage), "_last_cursor_index") and storage._last_cursor_index is None:
             # Never written through a cursor (read_steps, the loaders, TensorStorage(data)): the steps are
             # in order and nothing wraps around. SliceSampler would treat such a full storage as a ring
             # and join its last episode to its first when they share an id.

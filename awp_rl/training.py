@@ -218,7 +218,8 @@ class Trainer:
         self.checkpoint_dir = Path(checkpoint_dir) if checkpoint_dir is not None else None
         self.logger = logger
         self.progress = progress
-        self.dist = dist_info or DistInfo()
+        # without dist_info: the policy's device (bf16 autocast follows it; a CUDA policy is not a CPU run)
+        self.dist = dist_info or DistInfo(device=next((p.device for p in policy.parameters()), torch.device("cpu")))
         self.checkpoint_extra = dict(checkpoint_extra or {})
         self.step = 0
         self.params = [p for g in optimizer.param_groups for p in g["params"]]
@@ -275,6 +276,16 @@ class Trainer:
         self.step += 1
         return float(total.detach()), grad_norm, losses
 
+    def _all_finite(self, loss: float) -> bool:
+        """Whether the loss is finite on every rank: under DDP all ranks stop at the same step (one
+        rank raising alone would leave the others waiting in the next step's all-reduce)."""
+        finite = math.isfinite(loss)
+        if self.dist.world_size > 1:
+            flag = torch.tensor([0.0 if finite else 1.0], device=self.dist.device)
+            torch.distributed.all_reduce(flag)
+            finite = bool(flag.item() == 0)
+        return finite
+
     def train(self) -> TrainSummary:
         """Run from the current step (0, or where :meth:`resume` left it) to ``steps``."""
         start, t0 = self.step, time.perf_counter()
@@ -291,9 +302,9 @@ class Trainer:
             while self.step < self.steps:
                 batch = self.sampler.sample()
                 loss, grad_norm, losses = self._step(batch)
-                if not math.isfinite(loss):
-                    raise FloatingPointError(f"Trainer: the loss is {loss} at step {self.step}; "
-                                             "lower optim.lr or enable gradient clipping")
+                if not self._all_finite(loss):
+                    raise FloatingPointError(f"Trainer: the loss is {loss} at step {self.step} (on this rank or "
+                                             "another); lower optim.lr or enable gradient clipping")
                 window.append(loss)
                 for k, v in losses.items():
                     parts[k] = parts.get(k, 0.0) + float(v)

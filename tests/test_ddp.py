@@ -155,5 +155,47 @@ def test_bare_cuda_device_takes_the_local_rank(monkeypatch):
     assert T.init_distributed(device="cuda").device == torch.device("cuda")
 
 
+def _nan_worker(out: Path) -> None:
+    """Rank 1 sees a non-finite loss at step 2; every rank must stop there with FloatingPointError."""
+    torch.set_num_threads(1)
+    sys.path.insert(0, str(Path(__file__).parent))
+    from test_training import _cfg, _storage
+
+    from awp_rl import builders as B
+    from awp_rl.training import init_distributed
+
+    info = init_distributed()
+    cfg = _cfg(**{"train.steps": 5, "output_dir": str(out), "train.progress": "false"})
+    storage = _storage()
+    trainer = B.make_trainer(cfg, B.make_policy(cfg, normalizers=B.make_normalizers(cfg, storage)), storage,
+                             dist_info=info)
+    step = trainer._step
+
+    def nan_on_rank_1(batch):
+        loss, grad_norm, losses = step(batch)
+        return (float("nan") if info.rank == 1 and trainer.step == 2 else loss), grad_norm, losses
+
+    trainer._step = nan_on_rank_1
+    try:
+        trainer.train()
+    except FloatingPointError as err:
+        (out / f"raised{info.rank}").write_text(f"{trainer.step} {err}")
+    torch.distributed.destroy_process_group()
+
+
+def test_a_non_finite_loss_on_one_rank_stops_every_rank(tmp_path):
+    """A NaN loss on rank 1 stops both ranks at that step with FloatingPointError (rank 0 used to go on
+    and wait for rank 1 in the next step's gradient all-reduce)."""
+    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(Path(__file__).parents[1]))
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", "--master_port=0",
+           "--rdzv_backend=c10d", "--rdzv_endpoint=localhost:0", __file__, str(tmp_path), "nan"]
+    proc = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=240)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    for rank in (0, 1):
+        step, message = (tmp_path / f"raised{rank}").read_text().split(" ", 1)
+        assert step == "2" and "on this rank or another" in message
+
+
 if __name__ == "__main__":
-    (_draws_worker if sys.argv[2:] == ["draws"] else _worker)(Path(sys.argv[1]))
+    workers = {"draws": _draws_worker, "nan": _nan_worker}
+    workers.get(sys.argv[2] if len(sys.argv) > 2 else "", _worker)(Path(sys.argv[1]))

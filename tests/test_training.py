@@ -379,3 +379,17 @@ def test_diffusion_actor_replans_like_the_other_rows_without_n_action_steps(monk
     monkeypatch.setattr(E, "evaluate_suite", lambda *args, **kwargs: passed.update(kwargs) or [])
     B.run_evaluation(cfg, methods, progress=False)
     assert methods["DiffusionActor (low-dim)"].policy.replan_interval == passed["n_action_steps"] == 2
+
+
+def test_trainer_without_dist_info_takes_the_policys_device():
+    """Without ``dist_info`` the Trainer's device is the policy's (bf16 autocast follows it: a policy on
+    another device is not run under CPU autocast); "meta" stands in for "cuda"."""
+    import awp_rl.training as T
+
+    cfg = _cfg(**{"train.steps": 1, "train.progress": "false"})
+    storage = _storage()
+    policy = B.make_policy(cfg, normalizers=B.make_normalizers(cfg, storage))
+    assert B.make_trainer(cfg, policy, storage).dist.device == torch.device("cpu")
+    trainer = T.Trainer(policy.to("meta"), B.make_loss(cfg, policy), B.make_sampler(cfg, storage),
+                        torch.optim.SGD(policy.parameters(), lr=0.0), steps=1, ema_decay=None, progress=False)
+    assert trainer.dist.device.type == "meta"

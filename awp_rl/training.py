@@ -24,6 +24,7 @@ import csv
 import math
 import os
 import time
+import warnings
 from contextlib import nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -397,7 +398,8 @@ class Trainer:
 
         The policy configuration must match the checkpoint's (:func:`awp_rl.checkpoint.load_checkpoint`
         refuses otherwise). The current scheduler keeps its own schedule (e.g. more ``steps``) and
-        takes the saved step count. CSV logs are cut back to the resumed step so the loss curve
+        base learning rates (e.g. a lower ``optim.lr`` after a divergence; a warning names the change)
+        and takes the saved step count. CSV logs are cut back to the resumed step so the loss curve
         continues without duplicated steps.
         """
         if path is None:
@@ -413,18 +415,29 @@ class Trainer:
             raise ValueError(f"{path} holds a policy but no trainer state (not written by Trainer.save)")
         load_checkpoint(path, self.eval_policy)  # validates the configuration
         self.policy.load_state_dict(state["model"])
+        base_lrs = [g.get("initial_lr", g["lr"]) for g in self.optimizer.param_groups]  # this run's
         self.optimizer.load_state_dict(state["optimizer"])
         if self.scheduler is not None and state["scheduler"] is not None:
             sched = dict(state["scheduler"])
             if "lr_lambdas" in sched:  # keep the current schedule's own parameters
                 sched["lr_lambdas"] = [None] * len(sched["lr_lambdas"])
             self.scheduler.load_state_dict(sched)
+            saved = list(self.scheduler.base_lrs)
+            if saved != base_lrs:
+                warnings.warn(f"Trainer.resume: base learning rate(s) {base_lrs} instead of the checkpoint's {saved}",
+                              stacklevel=2)
+            self.scheduler.base_lrs = base_lrs
+            for group, base in zip(self.optimizer.param_groups, base_lrs):
+                group["initial_lr"] = base
             # recompute the lr of the current schedule at the resumed step
             lambdas = getattr(self.scheduler, "lr_lambdas", None)
             if lambdas is not None:
                 for group, base, fn in zip(self.optimizer.param_groups, self.scheduler.base_lrs, lambdas):
                     group["lr"] = base * fn(state["step"])
                 self.scheduler._last_lr = [g["lr"] for g in self.optimizer.param_groups]
+        elif self.scheduler is None:  # a constant lr: this run's
+            for group, base in zip(self.optimizer.param_groups, base_lrs):
+                group["lr"] = base
         if self.ema is not None and state["ema"] is not None:
             self.ema.load_state_dict(state["ema"])
         rngs = state["rng"]

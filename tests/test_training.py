@@ -393,3 +393,25 @@ def test_trainer_without_dist_info_takes_the_policys_device():
     trainer = T.Trainer(policy.to("meta"), B.make_loss(cfg, policy), B.make_sampler(cfg, storage),
                         torch.optim.SGD(policy.parameters(), lr=0.0), steps=1, ema_decay=None, progress=False)
     assert trainer.dist.device.type == "meta"
+
+
+def test_resume_takes_this_runs_learning_rate(tmp_path):
+    """A run resumed with another ``optim.lr`` (e.g. lower after a divergence) trains at that lr on the
+    current schedule, with a warning naming both; the same lr resumes silently (as before)."""
+    import warnings
+
+    storage = _storage()
+    cfg = _cfg(**{"train.steps": 6})
+    _trainer(cfg, storage, tmp_path, steps=3).train()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        same = _trainer(cfg, storage, tmp_path)
+        assert same.resume()
+    lower = _trainer(_cfg(**{"train.steps": 6, "optim.lr": 1e-4}), storage, tmp_path)
+    with pytest.warns(UserWarning, match=r"base learning rate\(s\) \[0.0001\] instead of the checkpoint's \[0.001\]"):
+        assert lower.resume() and lower.step == 3
+    fn = lower.scheduler.lr_lambdas[0]
+    assert lower.optimizer.param_groups[0]["lr"] == pytest.approx(1e-4 * fn(3))
+    assert same.optimizer.param_groups[0]["lr"] == pytest.approx(1e-3 * fn(3))
+    lower.train()
+    assert lower.optimizer.param_groups[0]["lr"] == pytest.approx(1e-4 * fn(6))

@@ -185,13 +185,18 @@ class DiffusionBaseline(TensorDictModuleBase):
         return {"obs_dims": dict(self.obs_dims), "action_dim": self.action_dim, "history": self.history,
                 "horizon": self.horizon, "num_steps": self.num_steps, "beta_start": self.beta_start,
                 "beta_end": self.beta_end, "hidden": self.hidden, "depth": self.depth,
-                "clip_actions": self.clip_actions,
+                "clip_actions": self.clip_actions, "chunk_key": self.chunk_key, "action_key": self.action_key,
                 "normalizers": self.normalizers.spec() if hasattr(self.normalizers, "spec") else {}}
 
     @classmethod
     def from_config(cls, config: Mapping) -> "DiffusionBaseline":
+        """Rebuild from :meth:`config`; a config saved before ``chunk_key``/``action_key`` were in it
+        gets the defaults (a nested key stored as a list, e.g. through JSON, becomes a tuple again)."""
         config = dict(config)
         spec = config.pop("normalizers", {}) or {}
+        for name in ("chunk_key", "action_key"):
+            if isinstance(config.get(name), list):
+                config[name] = tuple(config[name])
         return cls(normalizers=Normalizers.from_spec(spec), **config)
 
 

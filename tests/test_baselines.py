@@ -107,3 +107,25 @@ def test_beta_schedule_ends_in_noise():
         assert alpha_bar < 1e-3, (steps, float(alpha_bar))  # torchrl's fixed 1e-4..0.02 leaves 0.36 at 100 steps
     with pytest.raises(ValueError, match="beta_start"):
         DiffusionBaseline({"state": 2}, 2, history=1, horizon=1, beta_start=0.5, beta_end=0.1)
+
+
+def test_config_round_trips_the_keys():
+    """chunk_key / action_key are constructor arguments: config() carries them, from_config restores them;
+    a config saved without them (older versions) still loads, with the defaults."""
+    import inspect
+
+    base = _small(chunk_key=("plan", "chunk"), action_key="act")
+    config = base.config()
+    params = set(inspect.signature(DiffusionBaseline.__init__).parameters) - {"self"}
+    assert set(config) == params  # every constructor argument is in the config
+    clone = DiffusionBaseline.from_config(config)
+    assert (clone.chunk_key, clone.action_key, clone.out_keys) == (("plan", "chunk"), "act", [("plan", "chunk")])
+    clone.load_state_dict(base.state_dict())
+    td = TensorDict(state=torch.randn(3, 2, 2), block_pose=torch.randn(3, 2, 3), batch_size=[3])
+    assert clone(td)["plan", "chunk"].shape == (3, 4, 2)
+    assert clone.chunk_actor(2).action_keys == ["act"]
+    listed = DiffusionBaseline.from_config({**config, "chunk_key": ["plan", "chunk"]})  # e.g. through JSON
+    assert listed.chunk_key == ("plan", "chunk")
+    old = {k: v for k, v in config.items() if k not in ("chunk_key", "action_key")}
+    legacy = DiffusionBaseline.from_config(old)
+    assert (legacy.chunk_key, legacy.action_key) == ("action_chunk", "action")

@@ -282,3 +282,40 @@ def test_seeded_initialisation_values_are_those_of_torch_manual_seed():
         torch.manual_seed(3)
         add_lora(b, rank=4, layers=1)
     assert all(torch.equal(p, q) for p, q in zip(lora_parameters(a), lora_parameters(b)))
+
+
+class TestFailedAdd:
+    @pytest.mark.parametrize("when", ["before", "after"])
+    def test_failure_in_the_second_stream_leaves_the_policy_unchanged(self, monkeypatch, when):
+        """peft fails on the second stream (before or after replacing its modules): the first stream's
+        adapters are removed again, the flags restored, no spec recorded; a later add_lora works."""
+        import peft
+
+        policy = _make_policy()
+        for n, p in policy.named_parameters():  # a mixed trainable pattern, so that restoring it is seen
+            if n.startswith("streams.action.") and n.endswith(".bias"):
+                p.requires_grad_(False)
+        snapshot = _snapshot(policy)
+        real, calls = peft.inject_adapter_in_model, []
+
+        def flaky(cfg, net, *args, **kwargs):
+            calls.append(net)
+            if len(calls) == 2 and when == "before":
+                raise RuntimeError("injection failed")
+            out = real(cfg, net, *args, **kwargs)
+            if len(calls) == 2:
+                raise RuntimeError("injection failed")
+            return out
+
+        monkeypatch.setattr(peft, "inject_adapter_in_model", flaky)
+        with pytest.raises(RuntimeError, match="injection failed"):
+            add_lora(policy, rank=4, layers=2, targets=("attention", "mlp"))
+        assert len(calls) == 2
+        _assert_unchanged(policy, snapshot)
+        assert not any(".lora_" in n or ".base_layer." in n for n, _ in policy.named_modules())
+        assert not any(hasattr(policy.net(s), "peft_config") for s in policy.stream_names())
+        monkeypatch.setattr(peft, "inject_adapter_in_model", real)
+        names = add_lora(policy, rank=4, layers=1)
+        assert has_lora(policy) and names == lora_spec(policy).modules and len(names) > 0
+        remove_lora(policy)
+        _assert_unchanged(policy, snapshot)

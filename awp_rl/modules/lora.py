@@ -176,23 +176,58 @@ def add_lora(policy: nn.Module, rank: int = 16, layers: int = 4, targets: Sequen
     spec = LoraSpec(rank=int(rank), alpha=alpha, dropout=float(dropout), layers=int(layers),
                     targets=tuple([targets] if isinstance(targets, str) else targets),
                     requires_grad={n: p.requires_grad for n, p in policy.named_parameters()})
-    with torch.random.fork_rng(devices=[], enabled=seed is not None):
-        if seed is not None:
-            # the CPU default generator only: fork_rng(devices=[]) restores no other device's, and
-            # torch.manual_seed would reseed them (CUDA included); peft draws lora_A on the CPU
-            torch.random.default_generator.manual_seed(int(seed))
-        _inject(peft, nets, suffixes, spec, rank, layers, alpha, dropout)
-    if not spec.streams:
-        raise ValueError(f"add_lora: no module of {suffixes} in the first {layers} blocks of any stream")
     lora_cls = _lora_layer_cls()
-    spec.modules = sorted(n for n, m in policy.named_modules() if isinstance(m, lora_cls))
-    for n, p in policy.named_parameters():
-        is_lora = ".lora_" in n
-        if is_lora and p.dtype != torch.float32:  # fp32 adapters on a low-precision base
-            p.data = p.data.float()
-        p.requires_grad_(is_lora)
+    saved = {name: _net_state(net) for name, net in nets.items()}
+    try:  # all or nothing: a failure in any stream (peft's injection included) undoes every stream's
+        with torch.random.fork_rng(devices=[], enabled=seed is not None):
+            if seed is not None:
+                # the CPU default generator only: fork_rng(devices=[]) restores no other device's, and
+                # torch.manual_seed would reseed them (CUDA included); peft draws lora_A on the CPU
+                torch.random.default_generator.manual_seed(int(seed))
+            _inject(peft, nets, suffixes, spec, rank, layers, alpha, dropout)
+        if not spec.streams:
+            raise ValueError(f"add_lora: no module of {suffixes} in the first {layers} blocks of any stream")
+        spec.modules = sorted(n for n, m in policy.named_modules() if isinstance(m, lora_cls))
+        for n, p in policy.named_parameters():
+            is_lora = ".lora_" in n
+            if is_lora and p.dtype != torch.float32:  # fp32 adapters on a low-precision base
+                p.data = p.data.float()
+            p.requires_grad_(is_lora)
+    except BaseException:
+        for name, net in nets.items():
+            _restore_net(net, saved[name], lora_cls)
+        for n, p in policy.named_parameters():
+            p.requires_grad_(spec.requires_grad.get(n, p.requires_grad))
+        raise
     setattr(policy, _SPEC_ATTR, spec)
     return list(spec.modules)
+
+
+_MISSING = object()
+
+
+def _net_state(net: nn.Module) -> tuple[dict[str, nn.Module], Any, dict]:
+    """What :func:`_restore_net` needs to undo an injection into ``net``: its modules by name and its
+    ``peft_config`` (the object and a shallow copy: peft adds to an existing one in place)."""
+    config = vars(net).get("peft_config", _MISSING)
+    return dict(net.named_modules()), config, dict(config) if isinstance(config, dict) else None
+
+
+def _restore_net(net: nn.Module, state: tuple[dict[str, nn.Module], Any, dict], lora_cls) -> None:
+    """Put back the original modules in place of the LoRA layers injected since :func:`_net_state`
+    (peft wraps the original module as ``base_layer``: no copy), and the previous ``peft_config``."""
+    modules, config, config_copy = state
+    for name, module in list(net.named_modules()):
+        if isinstance(module, lora_cls) and modules.get(name) is not module:
+            parent, _, child = name.rpartition(".")
+            setattr(net.get_submodule(parent) if parent else net, child, modules.get(name, module.get_base_layer()))
+    if config is _MISSING:
+        vars(net).pop("peft_config", None)
+    else:
+        if isinstance(config, dict):
+            config.clear()
+            config.update(config_copy)
+        net.peft_config = config
 
 
 def _inject(peft, nets, suffixes, spec: LoraSpec, rank, layers, alpha, dropout) -> None:

@@ -145,3 +145,70 @@ def test_state_probe_windows_code_relative_actions_and_history(tmp_path):
     assert np.allclose(decoded[:, 0], action, atol=1e-3)  # the chunk's first target is the step's action
     absolute = probe.windows(storage, 4, "cos_sin")[1]
     assert torch.allclose(absolute[:, :2], torch.tensor(action / 256 - 1, dtype=torch.float32))
+
+
+def _load_table():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("pusht_table", ROOT / "recipes" / "pusht" / "table.py")
+    table = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(table)
+    return table
+
+
+def test_table_refuses_rows_of_another_evaluation_protocol(tmp_path):
+    """table.merge refuses a row evaluated with another max_steps, n_action_steps or eval.score_key
+    (naming run, field and both values); other num_steps / num_envs, the random row's None and older
+    files that lack a field still merge."""
+    from awp_rl.evaluation import EpisodeRecord, EvalResult, SuiteRow
+    from awp_rl.results import write_results
+
+    table = _load_table()
+
+    def row(method="AWP", domain="original", **info):
+        return SuiteRow(method, domain, EvalResult.from_episodes([EpisodeRecord(s, 0.5, False, 1) for s in (0, 1)],
+                                                                 0.0, **info))
+
+    proto = dict(max_steps=300, n_action_steps=8, num_envs=10, num_steps=10)
+    config = {"config": {"env": {"name": "pusht"}, "eval": {"score_key": None}}}
+    write_results([row(**proto), row("random", max_steps=300, n_action_steps=None, num_envs=10)], tmp_path,
+                  name="main", meta=config)
+    write_results([row(**dict(proto, max_steps=200))], tmp_path, name="short", meta=config)
+    write_results([row(**dict(proto, n_action_steps=4))], tmp_path, name="chunk4", meta=config)
+    write_results([row(**proto)], tmp_path, name="coverage",
+                  meta={"config": {"env": {"name": "pusht"}, "eval": {"score_key": "coverage"}}})
+    write_results([row("AWP (2 steps)", **dict(proto, num_steps=2, num_envs=1))], tmp_path, name="steps", meta=config)
+    write_results([row()], tmp_path, name="old")  # no info fields, no config: an older file
+    write_results([row("random", max_steps=300, n_action_steps=None)], tmp_path, name="rand", meta=config)
+
+    with pytest.raises(ValueError, match=r"'short'.*max_steps=200.*300"):
+        table.merge(tmp_path, "main", [("short", "AWP", "x")])
+    with pytest.raises(ValueError, match=r"'chunk4'.*n_action_steps=4.*8"):
+        table.merge(tmp_path, "main", [("chunk4", "AWP", "x")])
+    with pytest.raises(ValueError, match=r"'coverage'.*score_key='coverage'.*None"):
+        table.merge(tmp_path, "main", [("coverage", "AWP", "x")])
+    with pytest.raises(ValueError, match=r"'short'.*max_steps=200"):  # main recording nothing: the first row sets it
+        table.merge(tmp_path, "old", [("steps", "AWP (2 steps)", "a"), ("short", "AWP", "b")])
+    rows, _ = table.merge(tmp_path, "main", [("steps", "AWP (2 steps)", "AWP (2 steps)"), ("old", "AWP", "old"),
+                                             ("rand", "random", "random 2")])
+    assert {r.method for r in rows} == {"AWP", "random", "AWP (2 steps)", "old", "random 2"}
+
+
+def test_table_score_wording_follows_the_recorded_task(tmp_path, monkeypatch, capsys):
+    """table.py words the caption's score from the main run's recorded task (config env.name, else
+    eval.score_key), not from the results folder's name; the folder name only for files without either."""
+    from awp_rl.evaluation import EpisodeRecord, EvalResult, SuiteRow
+    from awp_rl.results import CONTACT_SCORE_TEXT, PUSHT_SCORE_TEXT, write_results
+
+    table = _load_table()
+    row = SuiteRow("AWP", "original", EvalResult.from_episodes([EpisodeRecord(0, 0.5, False, 1)], 0.0))
+    cases = {"runs": ({"config": {"env": {"name": "contact"}, "eval": {"score_key": "coverage"}}}, CONTACT_SCORE_TEXT),
+             "contact": ({"config": {"env": {"name": "pusht"}, "eval": {"score_key": None}}}, PUSHT_SCORE_TEXT),
+             "keyed": ({"config": {"eval": {"score_key": "coverage"}}}, CONTACT_SCORE_TEXT),
+             "older": ({}, PUSHT_SCORE_TEXT)}
+    for folder, (meta, text) in cases.items():
+        write_results([row], tmp_path / folder, name="main", meta=meta)
+        monkeypatch.setattr(sys, "argv", ["table.py", "main", "--results-dir", str(tmp_path / folder), "--out", "t"])
+        table.main()
+        assert text in (tmp_path / folder / "t.md").read_text(), folder
+    capsys.readouterr()

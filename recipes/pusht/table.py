@@ -8,7 +8,10 @@ reads ``results/pusht/<run>.json`` (written by ``main.py name=<run> ...``) and w
 ``results/pusht/small_table.md|json``. ``run:method=label`` takes another row than ``AWP`` (e.g.
 ``main:random=random``); with the same label as a row of the main run it adds that row's cells in
 other domains (an evaluation split over processes, e.g. ``small_lc:AWP(ol)=AWP(ol)``). Every run
-must have used the same evaluation seeds, and no cell may come twice.
+must have used the same evaluation seeds and protocol (each row's recorded ``max_steps`` and
+``n_action_steps``, the run's ``eval.score_key``; ``num_steps`` and ``num_envs`` may differ), and no
+cell may come twice. The caption's score wording follows the main run's recorded task
+(``config.env.name``, else ``config.eval.score_key``), the folder name only when neither is stored.
 """
 from __future__ import annotations
 
@@ -19,19 +22,66 @@ from awp_rl.evaluation import SuiteRow
 from awp_rl.results import CONTACT_SCORE_TEXT, load_results, results_table, write_results
 
 
+# per-row evaluation settings (EvalResult.info) that must agree across the merged rows; num_steps
+# (the sampling-steps ablation) and num_envs (batching only) are deliberately not compared
+ROW_PROTOCOL = ("max_steps", "n_action_steps")
+_MISSING = object()
+
+
+def _config(meta: dict) -> dict:
+    """The resolved config a results file stores (a merged table keeps it under ``main_meta``)."""
+    config = meta.get("config", _MISSING)
+    if config is _MISSING:
+        config = meta.get("main_meta", {}).get("config", {}) if isinstance(meta.get("main_meta"), dict) else {}
+    return config if isinstance(config, dict) else {}
+
+
+def _score_key(meta: dict):
+    """The run's ``eval.score_key`` (``None``: the reward), or ``_MISSING`` when the file lacks it."""
+    ev = _config(meta).get("eval")
+    return ev.get("score_key", _MISSING) if isinstance(ev, dict) else _MISSING
+
+
+def score_text(meta: dict, results_dir: Path) -> str | None:
+    """The caption's score wording: from the run's recorded task (``env.name``), else its score key,
+    else (older files) the results folder's name."""
+    env = _config(meta).get("env")
+    task = env.get("name") if isinstance(env, dict) else None
+    if task is None:
+        key = _score_key(meta)
+        task = results_dir.name if key is _MISSING else ("contact" if key == "coverage" else "pusht")
+    return CONTACT_SCORE_TEXT if task == "contact" else None
+
+
 def merge(results_dir: Path, main: str, ablations: list[tuple[str, str, str]]) -> tuple[list[SuiteRow], dict]:
     rows, meta = load_results(results_dir / f"{main}.json")
     seeds = {tuple(sorted(e.seed for e in r.result.episodes)) for r in rows}
     cells = {(r.method, r.domain) for r in rows}
+    # the main run's protocol: each field's recorded values (None: not applicable, the random row's
+    # n_action_steps); a field no main row records is taken from the first merged row that does
+    protocol = {f: {r.result.info[f]: main for r in rows if r.result.info.get(f) is not None} for f in ROW_PROTOCOL}
+    main_key = _score_key(meta)
     meta = {"runs": {main: "main"}, "main_meta": meta}
     for run, method, label in ablations:
-        extra, _ = load_results(results_dir / f"{run}.json")
+        extra, extra_meta = load_results(results_dir / f"{run}.json")
+        key = _score_key(extra_meta)
+        if key is not _MISSING and main_key is not _MISSING and key != main_key:
+            raise ValueError(f"run {run!r} was evaluated with eval.score_key={key!r}, {main!r} with {main_key!r}")
         picked = [r for r in extra if r.method == method]
         if not picked:
             raise ValueError(f"run {run!r} has no {method!r} row (it has: {sorted({r.method for r in extra})})")
         for r in picked:
             if tuple(sorted(e.seed for e in r.result.episodes)) not in seeds:
                 raise ValueError(f"run {run!r} ({r.domain}) was evaluated on other seeds than {main!r}")
+            for f in ROW_PROTOCOL:
+                value = r.result.info.get(f)
+                if value is None:
+                    continue
+                if protocol[f] and value not in protocol[f]:
+                    theirs = ", ".join(f"{v!r} ({src!r})" for v, src in protocol[f].items())
+                    raise ValueError(f"run {run!r} ({method}, {r.domain}) was evaluated with {f}={value!r}, "
+                                     f"the table's rows with {f}={theirs}")
+                protocol[f].setdefault(value, run)
             if (label, r.domain) in cells:
                 raise ValueError(f"run {run!r}: the table already has a {label!r} cell for {r.domain!r}")
             cells.add((label, r.domain))
@@ -59,7 +109,7 @@ def main() -> None:
     rows, meta = merge(results_dir, args.main, pairs)
     name = args.out or f"{args.main}_table"
     paths = write_results(rows, results_dir, name=name, title=f"{results_dir.name} — {name}", meta=meta,
-                          score_text=CONTACT_SCORE_TEXT if results_dir.name == "contact" else None)
+                          score_text=score_text(meta["main_meta"], results_dir))
     print(results_table(rows, sem=True))
     print(f"[table] {paths['md']}")
 

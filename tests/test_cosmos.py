@@ -139,6 +139,9 @@ class TestKeyMaps:
             f"blocks.{i}.self_attn.{p}" for i in range(3) for p in ("q_proj", "k_proj", "v_proj", "output_proj")]
         with pytest.raises(ValueError, match="num_layers must be an int >= 0, got -1"):
             cosmos_lora_targets(-1)
+        assert cosmos_lora_targets(2, depth=2) == cosmos_lora_targets(2)
+        with pytest.raises(ValueError, match="num_layers=3 exceeds the model's 2 blocks"):  # not silently fewer
+            cosmos_lora_targets(3, depth=2)
 
     @pytest.mark.parametrize("include_cross_attn, include_mlp", [(True, False), (False, False), (True, True)])
     def test_lora_targets_are_exactly_the_attention_linears_of_the_first_blocks(self, include_cross_attn,
@@ -320,6 +323,16 @@ class TestWithoutExtra:
 
 @needs_cosmos
 class TestWanVAETokenizer:
+    def test_make_tokenizer_passes_freeze_and_refuses_unknown_options(self):
+        """``make_tokenizer`` hands every option to the Wan VAE (``freeze`` was dropped) and names an
+        unknown one instead of ignoring it."""
+        from awp_rl.modules.tokenizers import make_tokenizer
+
+        tok = make_tokenizer({"kind": "wan_vae", "config": TINY_VAE, "freeze": False})
+        assert any(p.requires_grad for p in tok.vae.parameters())
+        with pytest.raises(ValueError, match=r"unknown option\(s\) \['temporal_padding'\]"):
+            make_tokenizer({"kind": "wan_vae", "config": TINY_VAE, "temporal_padding": "truncate"})
+
     def test_a_frozen_vae_stays_in_eval_mode_inside_a_training_model(self):
         """A parent's ``.train()`` leaves a frozen VAE in eval mode (its dropout, if any, stays off);
         an unfrozen one follows the parent."""

@@ -372,6 +372,7 @@ def cosmos_lora_targets(
     include_mlp: bool = False,
     *,
     prefix: str = "",
+    depth: int | None = None,
 ) -> list[str]:
     """Module names for LoRA on the first ``num_layers`` Cosmos blocks (paper: rank 16, first 4 layers).
 
@@ -380,13 +381,16 @@ def cosmos_lora_targets(
     ``mlp.layer1, mlp.layer2``. Norms and adaLN modulation are never targets. ``prefix`` is the
     WorldModelNet's name inside a larger module (``"streams.world_model.module."`` in an
     AdaWorldPolicy): peft matches a target by name suffix, so without it the other streams'
-    identically named blocks would match too.
+    identically named blocks would match too. ``depth`` (the model's block count, e.g.
+    ``len(net.blocks)``) refuses a ``num_layers`` beyond it instead of adapting fewer layers.
 
     >>> cosmos_lora_targets(1, include_cross_attn=False)
     ['blocks.0.self_attn.q_proj', 'blocks.0.self_attn.k_proj', 'blocks.0.self_attn.v_proj', 'blocks.0.self_attn.output_proj']
     """
     if not isinstance(num_layers, int) or num_layers < 0:
         raise ValueError(f"num_layers must be an int >= 0, got {num_layers!r}")
+    if depth is not None and num_layers > depth:  # peft only refuses when nothing matches: fewer layers, silently
+        raise ValueError(f"num_layers={num_layers} exceeds the model's {depth} blocks")
     layers = ["self_attn"] + (["cross_attn"] if include_cross_attn else [])
     names = []
     for i in range(num_layers):

@@ -184,7 +184,11 @@ def make_tokenizer(config: dict[str, Any]) -> Tokenizer:
     if kind == "wan_vae":
         from awp_rl.modules.wan_vae import WanVAETokenizer
 
-        return WanVAETokenizer(**{k: config[k] for k in ("config", "pretrained_path", "temporal_pad") if k in config})
+        known = ("config", "pretrained_path", "temporal_pad", "freeze")
+        unknown = sorted(set(config) - set(known))
+        if unknown:  # e.g. a misspelt "temporal_pad" would have been dropped silently
+            raise ValueError(f"wan_vae tokenizer: unknown option(s) {unknown}; expected a subset of {list(known)}")
+        return WanVAETokenizer(**config)
     if kind not in TOKENIZERS:
         raise ValueError(f"unknown tokenizer kind {kind!r}; expected one of {sorted(TOKENIZERS) + ['wan_vae']}")
     return TOKENIZERS[kind](**config)

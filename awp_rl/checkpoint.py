@@ -52,10 +52,9 @@ def save_checkpoint(path: str | os.PathLike, policy: AdaWorldPolicy, extra: dict
     config, state_dict = _plain(policy.config()), policy.state_dict()
     payload = {"format": FORMAT, "version": VERSION, "config": config, "state_dict": state_dict,
                "extra": extra or {}, "checksum": _checksum(config, state_dict)}
-    try:  # what read_checkpoint cannot read must not replace the last good checkpoint
-        _load_bytes(_serialise(_skeleton(payload["extra"])))
-    except Exception as err:
-        raise _unloadable(extra or {}, err) from err
+    err = _load_error(payload["extra"])  # what read_checkpoint cannot read must not replace the last good one
+    if err is not None:
+        raise _unloadable(payload["extra"], err) from err
     return atomic_torch_save(payload, path)
 
 
@@ -70,22 +69,16 @@ def _skeleton(obj: Any) -> Any:
     return obj
 
 
-def _serialise(obj: Any) -> bytes:
+def _load_error(obj: Any) -> Exception | None:
+    """Why ``torch.load(weights_only=True)`` would refuse ``obj`` (checked on its skeleton), or None."""
     buffer = io.BytesIO()
-    torch.save(obj, buffer)
-    return buffer.getvalue()
-
-
-def _load_bytes(data: bytes) -> Any:
-    return torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
-
-
-def _loads(obj: Any) -> bool:
+    torch.save(_skeleton(obj), buffer)
+    buffer.seek(0)
     try:
-        _load_bytes(_serialise(_skeleton(obj)))
-    except Exception:
-        return False
-    return True
+        torch.load(buffer, map_location="cpu", weights_only=True)
+    except Exception as err:
+        return err
+    return None
 
 
 def _unloadable(extra: dict, err: Exception) -> TypeError:
@@ -93,12 +86,12 @@ def _unloadable(extra: dict, err: Exception) -> TypeError:
     expected = ("expected tensors, numbers, strings, None and lists / tuples / dicts of them "
                 "(what torch.load(weights_only=True) reads)")
     for key, value in extra.items():
-        if _loads(value):
+        if _load_error(value) is None:
             continue
         where = f"extra[{key!r}]"
         while isinstance(value, (dict, list, tuple)):  # down to the innermost value it refuses
             items = value.items() if isinstance(value, dict) else enumerate(value)
-            inner = next(((k, v) for k, v in items if not _loads(v)), None)
+            inner = next(((k, v) for k, v in items if _load_error(v) is not None), None)
             if inner is None:
                 break
             where, value = f"{where}[{inner[0]!r}]", inner[1]

@@ -250,9 +250,7 @@ class Trainer:
         :meth:`resume` restores every rank's saved state over this."""
         rank = self.dist.rank
         torch.manual_seed(hash((torch.initial_seed(), rank)) % 2**63)
-        loss_gen = getattr(self.loss_module, "generator", None)
-        if isinstance(loss_gen, torch.Generator):
-            loss_gen.manual_seed(hash((loss_gen.initial_seed(), rank)) % 2**63)
+        _reseed_generator(self.loss_module, lambda gen: hash((gen.initial_seed(), rank)) % 2**63)
 
     # -- the policy to evaluate ----------------------------------------------------------------
     @property
@@ -447,15 +445,18 @@ class Trainer:
         else:  # resumed with another number of processes: fresh, distinct streams per rank
             torch.manual_seed(hash((state["step"], rank)) % 2**31)
             # the sampler (and a loss generator) too, or they would replay their construction seed's windows
-            gen = getattr(self.sampler, "generator", None)
-            if isinstance(gen, torch.Generator):
-                gen.manual_seed(hash((state["step"], rank, 1)) % 2**31)
-            loss_gen = getattr(self.loss_module, "generator", None)
-            if isinstance(loss_gen, torch.Generator):
-                loss_gen.manual_seed(hash((state["step"], rank, 2)) % 2**31)
+            _reseed_generator(self.sampler, lambda gen: hash((state["step"], rank, 1)) % 2**31)
+            _reseed_generator(self.loss_module, lambda gen: hash((state["step"], rank, 2)) % 2**31)
         self.step = int(state["step"])
         _truncate_csv_logs(self.logger, self.step)
         return True
+
+
+def _reseed_generator(owner, seed) -> None:
+    """Reseed ``owner.generator`` with ``seed(generator)`` when ``owner`` has a torch generator."""
+    gen = getattr(owner, "generator", None)
+    if isinstance(gen, torch.Generator):
+        gen.manual_seed(seed(gen))
 
 
 def _truncate_csv_logs(logger, step: int) -> None:

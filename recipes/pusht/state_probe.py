@@ -72,9 +72,9 @@ class ActionCode:
     ``absolute``: the env's target positions scaled from the workspace. ``relative``: each target
     minus the agent position at the chunk's first step, min-max scaled over the demonstrations."""
 
-    def __init__(self, kind: str, chunks: np.ndarray, agent: np.ndarray):
+    def __init__(self, kind: str = "absolute", chunks: np.ndarray | None = None, agent: np.ndarray | None = None):
         self.kind = kind
-        if kind == "relative":
+        if kind == "relative":  # the scale comes from the demonstrations' offsets
             offsets = (chunks - agent[:, None]).reshape(-1, 2)
             self.low, self.high = offsets.min(0), offsets.max(0)
 
@@ -117,7 +117,7 @@ def evaluate(model: FlowMLP, angle: str, seeds: range, horizon: int, n_action: i
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         from gym_pusht.envs.pusht import PushTEnv
-    code = code if code is not None else ActionCode("absolute", np.zeros((1, 1, 2)), np.zeros((1, 2)))
+    code = code if code is not None else ActionCode()
     generator, scores = torch.Generator().manual_seed(0), []
     for seed in seeds:
         env = PushTEnv(obs_type="state")

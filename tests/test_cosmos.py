@@ -261,6 +261,27 @@ class TestLoad:
         assert result.format == "diffusers"
         self._assert_loaded(net, diffusers_to_ours(model.state_dict()))
 
+    def test_diffusers_folder_with_an_fp16_variant_reads_one_set_of_weights(self, tmp_path, monkeypatch):
+        """diffusers saves ``*.fp16.safetensors`` beside the full-precision files: the loader reads the
+        plain ones (or ``variant="fp16"``), never both; a folder of variants only names them."""
+        net, model = self._net(), _make_diffusers(seed=2)
+        model.save_pretrained(tmp_path)
+        other = _make_diffusers(seed=3).to(torch.float16)
+        other.save_pretrained(tmp_path, variant="fp16")
+        read = []
+        real = cosmos._load_safetensors
+        monkeypatch.setattr(cosmos, "_load_safetensors", lambda f: read.append(f.name) or real(f))
+        load_cosmos_checkpoint(net, tmp_path)
+        assert read == ["diffusion_pytorch_model.safetensors"]
+        self._assert_loaded(net, diffusers_to_ours(model.state_dict()))
+        read.clear()
+        load_cosmos_checkpoint(net, tmp_path, variant="fp16")
+        assert read == ["diffusion_pytorch_model.fp16.safetensors"]
+        self._assert_loaded(net, {k: v.to(torch.float32) for k, v in diffusers_to_ours(other.state_dict()).items()})
+        (tmp_path / "diffusion_pytorch_model.safetensors").rename(tmp_path / "diffusion_pytorch_model.bf16.safetensors")
+        with pytest.raises(FileNotFoundError, match=r"variants there: \['bf16', 'fp16'\]"):
+            load_cosmos_checkpoint(net, tmp_path)
+
     def test_diffusers_config_mismatch_is_reported(self, tmp_path):
         model = _make_diffusers(seed=2, rope_scale=(1.0, 2.0, 2.0))  # same shapes, other RoPE
         model.save_pretrained(tmp_path)

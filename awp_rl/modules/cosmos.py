@@ -205,6 +205,7 @@ def load_cosmos_checkpoint(
     ema: bool = False,
     weights_only: bool = True,
     assign: bool = False,
+    variant: str | None = None,
 ) -> CosmosLoadResult:
     """Load Cosmos-Predict2 weights into a WorldModelNet.
 
@@ -220,6 +221,8 @@ def load_cosmos_checkpoint(
         ema: read the ``net_ema.`` copy of a training checkpoint instead of ``net.``.
         weights_only: passed to ``torch.load`` for ``.pt`` files.
         assign: passed to ``load_state_dict`` (use for a network built on the meta device).
+        variant: of a diffusers folder, the weight variant to read (``"fp16"``: the
+            ``*.fp16.safetensors`` files); ``None``: the plain files, or the only variant saved.
 
     Example:
         >>> import tempfile, torch
@@ -231,7 +234,7 @@ def load_cosmos_checkpoint(
         >>> net.t_embedding_norm.weight.tolist()
         [2.0, 2.0, 2.0, 2.0]
     """
-    raw, fmt, config = _read(Path(path), weights_only)
+    raw, fmt, config = _read(Path(path), weights_only, variant)
     sd = to_ours(raw, ema=ema)
     own = world_model_net.state_dict()
     missing = [k for k in own if k not in sd]
@@ -281,12 +284,12 @@ def _config_mismatch(net: nn.Module, config: dict[str, Any] | None) -> list[str]
     return [f"{k}: {theirs[k]!r} vs {v!r}" for k, v in diffusers_config(cfg).items() if k in theirs and theirs[k] != v]
 
 
-def _read(path: Path, weights_only: bool) -> tuple[dict[str, Any], str, dict[str, Any] | None]:
+def _read(path: Path, weights_only: bool, variant: str | None = None) -> tuple[dict[str, Any], str, dict[str, Any] | None]:
     """(state dict, its format, the diffusers config.json or None)."""
     if path.is_dir():
         folder = path / "transformer" if (path / "transformer").is_dir() else path
         sd: dict[str, Any] = {}
-        for f in _safetensors_files(folder):
+        for f in _safetensors_files(folder, variant):
             sd.update(_load_safetensors(f))
         config_file = folder / "config.json"
         config = json.loads(config_file.read_text()) if config_file.is_file() else None
@@ -309,15 +312,37 @@ def _torch_load(path: Path, weights_only: bool) -> Any:
         return torch.load(path, map_location="cpu", weights_only=weights_only)  # legacy (non-zip) format
 
 
-def _safetensors_files(folder: Path) -> list[Path]:
-    indices = sorted(folder.glob("*.safetensors.index.json"))
+_SHARD = re.compile(r"-\d+-of-\d+$")
+
+
+def _variant(name: str) -> str | None:
+    """diffusers' weight variant of a file name: ``diffusion_pytorch_model.fp16.safetensors`` and the
+    shard ``diffusion_pytorch_model.fp16-00001-of-00002.safetensors`` are ``"fp16"``; plain names ``None``."""
+    stem = _SHARD.sub("", name[: -len(".safetensors")])
+    return stem.rsplit(".", 1)[1] if "." in stem else None
+
+
+def _safetensors_files(folder: Path, variant: str | None = None) -> list[Path]:
+    """The weight files of one variant (diffusers saves ``fp16`` beside the full-precision files:
+    merging both would load the model twice, the later file silently winning)."""
+    index_name = "*.safetensors.index.json" if variant is None else f"*.safetensors.index.{variant}.json"
+    indices = sorted(folder.glob(index_name))
     if indices:
         weight_map = json.loads(indices[0].read_text())["weight_map"]
         return [folder / name for name in sorted(set(weight_map.values()))]
     files = sorted(folder.glob("*.safetensors"))
     if not files:
         raise FileNotFoundError(f"no .safetensors weights in {os.fspath(folder)!r}")
-    return files
+    by_variant: dict[str | None, list[Path]] = {}
+    for f in files:
+        by_variant.setdefault(_variant(f.name), []).append(f)
+    if variant is None and None not in by_variant and len(by_variant) == 1:
+        variant = next(iter(by_variant))  # only one variant saved (e.g. fp16 alone): unambiguous
+    if variant not in by_variant:
+        found = sorted(by_variant, key=lambda v: "" if v is None else v)
+        raise FileNotFoundError(f"no {'plain' if variant is None else repr(variant)} .safetensors weights in "
+                                f"{os.fspath(folder)!r}; variants there: {found} (pass variant=one of them)")
+    return by_variant[variant]
 
 
 def _load_safetensors(path: Path) -> dict[str, torch.Tensor]:

@@ -310,3 +310,21 @@ def test_zero_sampling_steps_and_bad_padding_flags_are_refused():
     td = _make_td()
     td["action_is_pad"] = torch.zeros(B, 8, dtype=torch.bool)
     assert policy.prepare(td, action=True).action_is_pad.shape == (B, 8)
+
+
+def test_streams_that_read_text_warn_once_when_the_input_has_none():
+    """A stream built with ``text_dim`` (a Cosmos world model's cross-attention) given no text runs
+    without it: that is said once per policy, and not at all when the text is there."""
+    import warnings
+
+    from test_lora import _batch, _make_policy
+
+    policy = _make_policy(text_dim=16)
+    with pytest.warns(UserWarning, match=r"'world_model'.*text_dim.*'text_embedding'"):
+        policy.act(_batch())
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        policy.act(_batch())  # once per policy
+        fresh = _make_policy(text_dim=16)
+        fresh.act(_batch(text_dim=16))
+        _make_policy().act(_batch())  # no stream reads text

@@ -16,6 +16,7 @@ Every token carries a mask (1 known, 0 target). Known tokens enter clean at flow
 """
 from __future__ import annotations
 
+import warnings
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -318,6 +319,18 @@ class AdaWorldPolicy(TensorDictModuleBase):
             x = x.float()
         return x[:, -steps:] if history else x[:, :steps]
 
+    def _warn_no_text(self, key) -> None:
+        """Once per policy: streams built to read text (a Cosmos world model's cross-attention) got none."""
+        readers = {n: {f: getattr(self.net(n).cfg, f) for f in ("text_dim", "text_pool_dim") if getattr(self.net(n).cfg, f)}
+                   for n in self.stream_names()}
+        readers = {n: r for n, r in readers.items() if r}
+        if readers:
+            warnings.warn(f"AdaWorldPolicy: the streams {readers} read text, but the input has no {key!r}: they run "
+                          "without it (no text cross-attention, no pooled text). Pass the prompt's embedding under that "
+                          "key (awp_rl.modules.text), or build the streams with text_dim=None, text_pool_dim=None.",
+                          UserWarning, stacklevel=4)
+        self.__dict__["_warned_no_text"] = True
+
     def _text(self, text: torch.Tensor, key) -> torch.Tensor:
         """Check a text embedding [B, L, D] against every stream that reads text."""
         if not text.is_floating_point():
@@ -384,6 +397,8 @@ class AdaWorldPolicy(TensorDictModuleBase):
         text = td.get(k.text, None)
         if text is not None:
             p.text = self._text(text.reshape(b, *text.shape[td.batch_dims:]), k.text).to(dev)
+        elif not self.__dict__.get("_warned_no_text", False):
+            self._warn_no_text(k.text)
         if self.has("force"):
             fdim = self.net("force").cfg.in_channels
             p.force = self._norm("force", self._seq(td, k.force, h.n_force_history, fdim, "history force", b)).to(dev)

@@ -328,3 +328,42 @@ def test_streams_that_read_text_warn_once_when_the_input_has_none():
         fresh = _make_policy(text_dim=16)
         fresh.act(_batch(text_dim=16))
         _make_policy().act(_batch())  # no stream reads text
+
+
+def test_t_known_outside_the_flow_and_fractional_steps_are_refused():
+    """``t_known`` must be a flow time in [0, 1) (NaN gave non-finite actions, silently); ``num_steps``
+    an int >= 1 (2.5 failed later inside ``torch.linspace``); numpy ints are fine."""
+    import numpy as np
+
+    sizes = preset("tiny", latent_channels=192)
+    for kwargs in ({"t_known": float("nan")}, {"t_known": -3.0}, {"t_known": 1.0}, {"num_steps": 2.5},
+                   {"num_steps": True}):
+        with pytest.raises(ValueError, match=next(iter(kwargs))):
+            AdaWorldPolicy(None, ActionExpert(sizes.action_expert), None, horizons=sizes.horizons, **kwargs)
+    policy = _make_policy(wm=False, force=False)
+    with pytest.raises(ValueError, match="num_steps"):
+        policy.act(_make_td(), num_steps=2.5)
+    ref = policy.act(_make_td(), num_steps=2, generator=torch.Generator().manual_seed(0))["action"]
+    out = policy.act(_make_td(), num_steps=np.int64(2), generator=torch.Generator().manual_seed(0))["action"]
+    assert torch.equal(ref, out)
+
+
+def test_initial_noise_is_drawn_on_the_generators_device(monkeypatch):
+    """A CPU generator (the AdaOL hook's, the protocol's planner seeds) with a policy elsewhere: the
+    noise is drawn on the CPU and moved (``randn(generator=cpu, device=cuda)`` raises on a GPU)."""
+    from awp_rl.modules import sampler
+
+    devices = []
+    real = torch.randn
+
+    def randn(*args, generator=None, device=None, **kwargs):
+        devices.append((torch.device(device), None if generator is None else generator.device))
+        return real(*args, generator=generator, device=device, **kwargs)
+
+    monkeypatch.setattr(sampler.torch, "randn", randn)
+    x = torch.zeros(2, 3, device="meta")
+    mask = torch.zeros(2, dtype=torch.bool, device="meta")
+    out = sampler.noise_targets({"a": (x, mask)}, torch.Generator())
+    assert devices == [(torch.device("cpu"), torch.device("cpu"))] and out["a"][0].device.type == "meta"
+    sampler.noise_targets({"a": (x, mask)})
+    assert devices[-1] == (torch.device("meta"), None)

@@ -16,6 +16,7 @@ Every token carries a mask (1 known, 0 target). Known tokens enter clean at flow
 """
 from __future__ import annotations
 
+import numbers
 import warnings
 from dataclasses import asdict, dataclass, field
 from typing import Any
@@ -136,8 +137,10 @@ class AdaWorldPolicy(TensorDictModuleBase):
             raise ValueError("AdaWorldPolicy needs at least one stream (world_model, action_expert, force_predictor)")
         if fusion not in FUSIONS:
             raise ValueError(f"AdaWorldPolicy: unknown fusion {fusion!r}; expected one of {FUSIONS}")
-        if num_steps < 1:
-            raise ValueError(f"AdaWorldPolicy: num_steps must be >= 1, got {num_steps}")
+        if isinstance(num_steps, bool) or not isinstance(num_steps, numbers.Integral) or num_steps < 1:
+            raise ValueError(f"AdaWorldPolicy: num_steps must be an int >= 1, got {num_steps!r}")
+        if not 0.0 <= float(t_known) < 1.0:  # NaN fails too
+            raise ValueError(f"AdaWorldPolicy: t_known (the flow time of the known tokens) must be in [0, 1), got {t_known!r}")
         unknown = [n for n in x0_prediction if n not in streams]
         if unknown:
             raise ValueError(f"AdaWorldPolicy: x0_prediction names {unknown}, expected streams of this policy {list(streams)}")
@@ -161,7 +164,7 @@ class AdaWorldPolicy(TensorDictModuleBase):
         self.tokenizer = tokenizer
         self.horizons = horizons or Horizons()
         self.fusion = fusion
-        self.num_steps = num_steps
+        self.num_steps = int(num_steps)
         if normalizers is None:
             from awp_rl.data.normalizers import Normalizers
 

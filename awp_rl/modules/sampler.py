@@ -6,6 +6,7 @@ entries are the inputs, bit for bit.
 """
 from __future__ import annotations
 
+import numbers
 from typing import Callable
 
 import torch
@@ -22,7 +23,10 @@ def noise_targets(flow: Flow, generator: torch.Generator | None = None) -> Flow:
     """Replace every target entry by standard normal noise (the t = 1 end of the flow)."""
     out = {}
     for name, (x, mask) in flow.items():
-        eps = torch.randn(x.shape, generator=generator, device=x.device, dtype=x.dtype)
+        # drawn where the generator lives (a CPU generator with a CUDA policy: the AdaOL hook's, the
+        # protocol's planner seeds), then moved; the same numbers as before wherever the two agree
+        where = x.device if generator is None else generator.device
+        eps = torch.randn(x.shape, generator=generator, device=where, dtype=x.dtype).to(x.device)
         out[name] = (torch.where(expand_mask(mask, x), x, eps), mask)
     return out
 
@@ -51,13 +55,13 @@ def euler_sample(velocity: Callable[[Flow, torch.Tensor], dict[str, torch.Tensor
         >>> out["a"][0, 0].item(), out["a"][0, 1].item()
         (1.0, 0.0)
     """
-    if num_steps < 1:
-        raise ValueError(f"num_steps must be >= 1, got {num_steps}")
+    if isinstance(num_steps, bool) or not isinstance(num_steps, numbers.Integral) or num_steps < 1:
+        raise ValueError(f"num_steps must be an int >= 1, got {num_steps!r}")
     known = {name: (x, mask) for name, (x, mask) in flow.items()}
     state = noise_targets(flow, generator)
     b = next(iter(flow.values()))[0].shape[0]
     device = next(iter(flow.values()))[0].device
-    ts = torch.linspace(1.0, 0.0, num_steps + 1, device=device)
+    ts = torch.linspace(1.0, 0.0, int(num_steps) + 1, device=device)
     for i in range(num_steps):
         v = velocity(state, ts[i].expand(b))
         dt = ts[i + 1] - ts[i]

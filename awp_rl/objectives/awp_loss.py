@@ -8,7 +8,11 @@ the model's velocity is regressed onto ``v = eps - x0`` on *target* tokens only:
     loss_world_model = (n_II / B) * w_wm * MSE over the future latents
     loss_force       = (n_II / B) * w_f  * MSE over the future force
 
-so that their sum is, in expectation, ``p_a L1 + (1 - p_a) L2``. Noise is sampled explicitly here
+so that their sum is, in expectation, ``p_a L1 + (1 - p_a) L2``. Near an episode's end the window's
+future frames and force repeat the last observation (docs/data_contract.md) while the chunk repeats
+the last action: L1 leaves those padded actions out, L2 keeps the padded futures on purpose — they
+teach the world model that the scene rests once the commanded position holds (PushT's PD target,
+the contact arm at its last pose); ``action_is_pad`` marks which of them are padding. Noise is sampled explicitly here
 (TorchRL's loss metaclass runs forward in deterministic exploration mode).
 """
 from __future__ import annotations

@@ -53,6 +53,7 @@ __all__ = [
     "protocol_to_eval_result",
     "EvalSeeds",
     "RandomActor",
+    "action_bounds",
     "check_eval_seeds",
     "evaluate_policy",
     "evaluate_random",
@@ -335,7 +336,10 @@ def _actor(policy, n_action_steps: int | None, num_steps: int | None, sample_see
 # ---------------------------------------------------------------------------------------------
 # the episode loop
 # ---------------------------------------------------------------------------------------------
-def _bounds(env: EnvBase):
+def action_bounds(env: EnvBase) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+    """``(low, high)`` of a bounded action spec, else ``(None, None)``: what every evaluation loop here
+    (and the AdaOL protocol) clamps a sampled action to before ``env.step`` — a flow-matching sample can
+    leave the demonstrations' range, and not every env clips (gym-pusht does not)."""
     space = getattr(env.action_spec, "space", None)
     low, high = getattr(space, "low", None), getattr(space, "high", None)
     return (low, high) if low is not None and high is not None else (None, None)
@@ -351,7 +355,7 @@ def _flat(td: TensorDictBase, key: NestedKey, n: int, default=None) -> torch.Ten
 def _run_episodes(env: EnvBase, actor, seeds: list[int], *, success_key: NestedKey, score_key: NestedKey | None,
                   progress: bool, desc: str) -> list[EpisodeRecord]:
     n = max(1, env.batch_size.numel())
-    low, high = _bounds(env)
+    low, high = action_bounds(env)
     action_key = env.action_key
     wanted = set(seeds)
     records: dict[int, EpisodeRecord] = {}
@@ -754,7 +758,7 @@ def imagination_rollout(policy, env_factory: EnvFactory, seed: int, *, warmup_st
     h = policy.horizons
     env = env_factory(int(seed))
     try:
-        low, high = _bounds(env)
+        low, high = action_bounds(env)
 
         def step(td, action):
             if low is not None:

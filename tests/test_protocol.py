@@ -147,3 +147,37 @@ def test_success_comes_from_the_steps_and_a_failing_close_restores_the_mode():
         run_adaol_protocol(policy, lambda s: make_square_env("B", seed=s), trials=1, adapt_trials=0, seeds=[3],
                            n_action_steps=4, max_steps=4, hook=hook)
     assert policy.training
+
+
+def test_actions_are_clamped_to_the_spec_before_the_env_and_the_hook(monkeypatch):
+    """As in ``evaluate_policy``, a sampled action outside the env's bounded action spec is clamped
+    before ``env.step`` (gym-pusht does not clip), and the hook learns from the action executed."""
+    import awp_rl.collectors.protocol as protocol
+    from awp_rl.collectors.adaol import AdaOLHook
+
+    class Wild(torch.nn.Module):  # plans outside SquareWorld's [-1, 1]²
+        def forward(self, td):
+            return td.set("action", torch.tensor([5.0, -0.5]))
+
+    monkeypatch.setattr(protocol, "make_chunk_actor", lambda *a, **k: Wild())
+    policy = _square_policy()
+    hook = AdaOLHook(policy, **HOOK)
+    seen = []
+    monkeypatch.setattr(hook, "observe", lambda chunk: seen.append(chunk.get("action").clone()))
+    stepped = []
+
+    def factory(seed):
+        env = make_square_env("B", seed=seed, max_steps=100)
+        base_step = env.base_env._step
+
+        def _step(td):
+            stepped.append(td.get("action").clone())
+            return base_step(td)
+
+        env.base_env._step = _step
+        return env
+
+    run_adaol_protocol(policy, factory, trials=1, adapt_trials=0, seeds=[3], n_action_steps=4, max_steps=4, hook=hook)
+    expected = torch.tensor([1.0, -0.5])
+    assert len(stepped) == 4 and all(torch.equal(a, expected) for a in stepped)
+    assert torch.equal(torch.cat(seen), expected.expand(4, 2))

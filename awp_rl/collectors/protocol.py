@@ -2,7 +2,8 @@
 pre-trained weights, trials 1..adapt_trials adapt online, the rest run frozen.
 
 One trial = one episode from ``env_factory(seed)``: the chunk actor plans every ``n_action_steps``
-steps; after each executed chunk the steps go to :meth:`AdaOLHook.observe` (adapting trials update
+steps (each action clamped to the env's action spec before it is executed, as in
+:func:`awp_rl.evaluation.evaluate_policy`); after each executed chunk the steps go to :meth:`AdaOLHook.observe` (adapting trials update
 the adapters on every completed transition, frozen trials only measure the discrepancy). The trial
 stops at the env's ``done`` or after ``max_steps``. Per-trial records match what
 :func:`awp_rl.results.plot_adaol_trials` reads (``trial``, ``adapt``, ``score``, ``discrepancy``)::
@@ -32,6 +33,7 @@ from torchrl.envs.utils import step_mdp
 
 from awp_rl.collectors.actor import add_init_tracker, make_chunk_actor
 from awp_rl.collectors.adaol import AdaOLHook
+from awp_rl.evaluation import action_bounds
 from awp_rl.modules.policy import AdaWorldPolicy
 
 __all__ = ["TrialRecord", "ProtocolResult", "run_adaol_protocol", "PHASES"]
@@ -146,13 +148,18 @@ class ProtocolResult:
 
 def _run_trial(env: EnvBase, actor, hook: AdaOLHook, n_action_steps: int, max_steps: int, reward_key: NestedKey,
                success_key: NestedKey, score_key: NestedKey | None = None) -> dict[str, Any]:
+    low, high = action_bounds(env)  # clamped as evaluate_policy does: AWP and AWP(ol) execute the same actions
+    action_key = env.action_key
     td = env.reset()
     chunk: list[TensorDictBase] = []
     # success, like the score, is read from the steps taken (as evaluate_policy does), not from the reset
     score, total, success, steps = -math.inf, 0.0, False, 0
     start = len(hook.history)
     for _ in range(max_steps):
-        td = env.step(actor(td))
+        td = actor(td)
+        if low is not None:  # the executed (clamped) action is also what the hook learns from
+            td.set(action_key, td.get(action_key).clamp(low.to(td.device), high.to(td.device)))
+        td = env.step(td)
         steps += 1
         reward = float(td.get(("next", reward_key)).sum())
         value = reward if score_key is None else float(td.get(("next", score_key)).float().max())

@@ -239,6 +239,34 @@ def make_expert(cfg: Any):
     return ContactExpert(**_plain(_get(cfg, "data.expert", {})))
 
 
+def _non_default_kwargs(cls: type, kwargs: Mapping[str, Any]) -> dict[str, Any]:
+    """The entries of ``kwargs`` that differ from the defaults of ``cls``'s constructor (an
+    argument without a default, or not in its signature, is kept).
+
+    >>> from awp_rl.envs.contact_expert import ContactExpert
+    >>> _non_default_kwargs(ContactExpert, {"target_force": 7, "speed": 0.004})
+    {'speed': 0.004}
+    """
+    import inspect
+
+    params = inspect.signature(cls.__init__).parameters
+    return {k: v for k, v in kwargs.items()
+            if k not in params or params[k].default is inspect.Parameter.empty or v != params[k].default}
+
+
+def _expert_kwargs(cfg: DictConfig) -> dict[str, Any]:
+    """The expert's settings that are part of a dataset's request: those that differ from the
+    expert's own defaults (``data.expert`` for the contact task, ``data.expert_seed`` for PushT), so
+    datasets collected with the default expert (before the expert was part of the request) still match."""
+    if _task(cfg) == "pusht":
+        from awp_rl.envs.pusht_expert import PushTExpert
+
+        return _non_default_kwargs(PushTExpert, {"seed": int(_get(cfg, "data.expert_seed", 0))})
+    from awp_rl.envs.contact_expert import ContactExpert
+
+    return _non_default_kwargs(ContactExpert, _plain(_get(cfg, "data.expert", {})) or {})
+
+
 def _dataset_path(cfg: DictConfig) -> Path:
     path = _get(cfg, "data.path", None)
     if path is None:
@@ -254,7 +282,8 @@ def make_dataset(cfg: Any, *, progress: bool = True):
     written to ``data.path`` (default ``<output_dir>/demos``); an existing dataset of the same
     request is reused, an interrupted collection resumes. ``data.in_memory`` reads it into RAM.
 
-    A dataset of another request (other episodes, env options) is replaced only in a fresh run's
+    A dataset of another request (other episodes, env options, expert settings: contact
+    ``data.expert``, PushT ``data.expert_seed``) is replaced only in a fresh run's
     own folder; a ``data.path`` given explicitly (demonstrations shared between runs) or a
     ``resume=true`` run (its checkpoint was trained on them) refuses with an error naming what
     differs instead of overwriting them.
@@ -272,7 +301,8 @@ def make_dataset(cfg: Any, *, progress: bool = True):
     keep = shared or bool(_get(cfg, "resume", False))
     try:
         collect_demonstrations(partial(_build_env, task, 1), make_expert(cfg), n, path, seeds=first_seed,
-                               progress=progress, env_kwargs=kwargs, max_steps=kwargs["max_steps"], overwrite=not keep)
+                               progress=progress, env_kwargs=kwargs, max_steps=kwargs["max_steps"], overwrite=not keep,
+                               expert_kwargs=_expert_kwargs(cfg))
     except DatasetRequestError as err:
         why = "data.path is given explicitly" if shared else "resume=true"
         raise DatasetRequestError(path, err.differences, f"not replaced because {why}: run with the config they were "
@@ -305,22 +335,52 @@ def make_sampler(cfg: Any, storage, *, rank: int = 0, batch_size: int | None = N
 
 
 # ----------------------------------------------------------------------------------------- model
+def _tokenizer_options() -> dict[str, tuple[str, ...]]:
+    """``{kind: option names}`` of every known tokenizer kind (its constructor's arguments)."""
+    import inspect
+
+    from awp_rl.modules.tokenizers import TOKENIZERS, WAN_VAE_OPTIONS
+
+    options = {kind: tuple(name for name, p in inspect.signature(cls.__init__).parameters.items()
+                           if name != "self" and p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY))
+               for kind, cls in TOKENIZERS.items()}
+    options["wan_vae"] = WAN_VAE_OPTIONS
+    return options
+
+
 def make_tokenizer(cfg: Any):
     """The image tokenizer E(.) of ``cfg.tokenizer`` (``kind`` + its arguments; ``train`` is skipped).
 
+    The section is shared by the kinds: an option of another known kind than ``kind`` (the recipes'
+    ``patch`` of ``pixel_patch`` under ``tokenizer.kind=conv_autoencoder``) is ignored, an option
+    no known kind takes is refused.
+
     >>> make_tokenizer({"tokenizer": {"kind": "conv_autoencoder", "latent_channels": 4}}).latent_channels
     4
+    >>> make_tokenizer({"tokenizer": {"kind": "conv_autoencoder", "patch": 8}}).kind
+    'conv_autoencoder'
     """
     from awp_rl.modules.tokenizers import make_tokenizer as _make
 
     cfg = as_config(cfg)
     tok = _plain(_get(cfg, "tokenizer", {"kind": "pixel_patch", "patch": 8}))
-    return _make({k: v for k, v in tok.items() if k != "train"})
+    tok = {k: v for k, v in tok.items() if k != "train"}
+    options = _tokenizer_options()
+    own = options.get(tok.get("kind"))
+    if own is not None:
+        others = {name for kind, names in options.items() if kind != tok["kind"] for name in names}
+        tok = {k: v for k, v in tok.items() if k == "kind" or k in own or k not in others}
+        unknown = sorted(set(tok) - {"kind", *own})
+        if unknown and tok["kind"] != "wan_vae":  # make_tokenizer names the Wan VAE's own
+            raise ValueError(f"tokenizer.kind={tok['kind']}: unknown option(s) {unknown} in the tokenizer section; "
+                             f"{tok['kind']} takes {list(own)}")
+    return _make(tok)
 
 
 def make_trained_tokenizer(cfg: Any, storage, *, dist_info=None, progress: bool = True):
     """:func:`make_tokenizer`, trained on the frames of ``storage`` when it is trainable
-    (``tokenizer.train.steps`` > 0) and saved to ``<output_dir>/tokenizer.pt``.
+    (``tokenizer.train.steps`` > 0, required for a trainable kind such as ``conv_autoencoder``: the
+    policy freezes its tokenizer) and saved to ``<output_dir>/tokenizer_<n>steps.pt``.
 
     A saved tokenizer is reused only when its configuration, training settings (steps, batch size,
     lr, seed, camera keys) and data (step count and a CRC of a few frames) match
@@ -333,8 +393,11 @@ def make_trained_tokenizer(cfg: Any, storage, *, dist_info=None, progress: bool 
     dist_info = dist_info or DistInfo()
     tokenizer = make_tokenizer(cfg)
     steps = int(_get(cfg, "tokenizer.train.steps", 0))
-    if not getattr(tokenizer, "trainable", False) or steps == 0:
+    if not getattr(tokenizer, "trainable", False):
         return tokenizer
+    if steps <= 0:
+        raise ValueError(f"tokenizer.train.steps={steps}: {tokenizer.kind} is trainable: set tokenizer.train.steps > 0, "
+                         "or the policy freezes a random encoder")
     path = Path(_get(cfg, "output_dir", "outputs")) / f"tokenizer_{len(storage)}steps.pt"
     kwargs = dict(steps=steps, batch_size=int(_get(cfg, "tokenizer.train.batch_size", 64)),
                   lr=float(_get(cfg, "tokenizer.train.lr", 1e-3)), keys=task_dims(cfg)["views"],

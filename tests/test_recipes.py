@@ -212,3 +212,159 @@ def test_table_score_wording_follows_the_recorded_task(tmp_path, monkeypatch, ca
         table.main()
         assert text in (tmp_path / folder / "t.md").read_text(), folder
     capsys.readouterr()
+
+
+# ------------------------------------------------------------- expert settings in the dataset request
+def _step_env():
+    """A tiny unbatched TorchRL env: state = (step, 0), episodes of 3 steps."""
+    from tensordict import TensorDict
+    from torchrl.data import Bounded, Composite, Unbounded
+    from torchrl.envs import EnvBase
+
+    class StepEnv(EnvBase):
+        def __init__(self):
+            super().__init__(batch_size=torch.Size([]))
+            self.observation_spec = Composite(state=Unbounded(shape=(2,)))
+            self.action_spec = Bounded(-100.0, 100.0, shape=(2,))
+            self.reward_spec = Unbounded(shape=(1,))
+
+        def _reset(self, tensordict=None, **kwargs):
+            self.t = 0
+            return TensorDict(state=torch.zeros(2), done=torch.zeros(1, dtype=torch.bool),
+                              terminated=torch.zeros(1, dtype=torch.bool))
+
+        def _step(self, tensordict):
+            self.t += 1
+            end = torch.tensor([self.t >= 3])
+            return TensorDict(state=torch.tensor([float(self.t), 0.0]), reward=torch.zeros(1), done=end,
+                              terminated=end.clone())
+
+        def _set_seed(self, seed):
+            pass
+
+    return StepEnv()
+
+
+def test_collect_request_includes_the_expert_settings(tmp_path):
+    """collect_demonstrations(expert_kwargs=...) makes the expert's settings part of the request: a
+    dataset collected by an expert with other settings is replaced (overwrite=True) or refused with a
+    DatasetRequestError naming the expert field, never silently reused; the same settings, or none
+    for a dataset collected without any, reuse it (and an empty dict is stored as no settings)."""
+    from awp_rl.data.collect import DatasetRequestError, collect_demonstrations
+    from awp_rl.data.storage import read_metadata
+
+    calls = []
+
+    def expert(gain):
+        def act(env, td):
+            calls.append(1)
+            return td.get("state") * 0 + gain
+        return act
+
+    path = tmp_path / "demos"
+
+    def collect(gain, kwargs, **over):
+        calls.clear()
+        return collect_demonstrations(_step_env, expert(gain), 1, path, seeds=0, progress=False,
+                                      expert_kwargs=kwargs, **over)
+
+    assert collect(1.0, None)[:]["action"].unique().tolist() == [1.0] and calls
+    assert "expert" not in read_metadata(path)  # without settings: the request as before
+    for same in (None, {}):
+        collect(1.0, same)
+        assert not calls, same  # reused
+    with pytest.raises(DatasetRequestError, match=r"expert\.gain: None there, 2\.0 here") as err:
+        collect(2.0, {"gain": 2.0})
+    assert "expert" in err.value.differences and not calls
+    assert collect(2.0, {"gain": 2.0}, overwrite=True)[:]["action"].unique().tolist() == [2.0] and calls
+    assert read_metadata(path)["expert"] == {"gain": 2.0}
+    collect(2.0, {"gain": 2.0})
+    assert not calls  # the same settings: reused
+    for other in (None, {"gain": 3.0}):  # a request without settings does not match one with them either
+        with pytest.raises(DatasetRequestError, match=r"expert\.gain: 2\.0 there"):
+            collect(3.0, other)
+    assert collect(1.0, None, overwrite=True)[:]["action"].unique().tolist() == [1.0]
+    assert "expert" not in read_metadata(path)
+
+
+def test_make_dataset_request_holds_the_non_default_expert_settings(tmp_path, monkeypatch):
+    """make_dataset passes the expert settings that differ from the expert's own defaults: PushT
+    data.expert_seed (a default-seed dataset keeps the old request: no "expert" in its metadata),
+    contact data.expert against ContactExpert's constructor defaults."""
+    import awp_rl.data.collect as C
+    from awp_rl import builders as B
+    from awp_rl.data.storage import read_metadata
+
+    def pusht(**data):
+        return {"output_dir": str(tmp_path / "run"), "data": {"n_episodes": 1, **data},
+                "model": {"horizons": {"history": 1}},
+                "env": {"name": "pusht", "image_size": 16, "max_steps": 3, "block_pose_in_state": True}}
+
+    demos = tmp_path / "run" / "demos"
+    B.make_dataset(pusht(), progress=False)
+    assert "expert" not in read_metadata(demos)
+    B.make_dataset(pusht(expert_seed=0), progress=False)  # the default seed: the same request
+    assert "expert" not in read_metadata(demos)
+    with pytest.raises(C.DatasetRequestError, match=r"expert\.seed: None there, 3 here.*resume=true"):
+        B.make_dataset({**pusht(expert_seed=3), "resume": True}, progress=False)
+    B.make_dataset(pusht(expert_seed=3), progress=False)  # a fresh run: recollected with that expert
+    assert read_metadata(demos)["expert"] == {"seed": 3}
+
+    seen = []
+
+    def capture(*args, **kwargs):
+        seen.append(kwargs.get("expert_kwargs"))
+        raise KeyboardInterrupt  # nothing is collected
+
+    monkeypatch.setattr(C, "collect_demonstrations", capture)
+    for expert, request in (({}, {}), ({"target_force": 7, "tare": "measure"}, {}),
+                            ({"target_force": 4.0, "speed": 0.002, "force_feedback": False},
+                             {"target_force": 4.0, "force_feedback": False})):
+        cfg = {"output_dir": str(tmp_path / "contact"), "env": {"name": "contact"}, "data": {"expert": expert}}
+        with pytest.raises(KeyboardInterrupt):
+            B.make_dataset(cfg, progress=False)
+        assert (seen[-1] or {}) == request and seen[-1] is not None, expert
+
+
+# ---------------------------------------------------------------------------------- tokenizer section
+def test_make_tokenizer_ignores_the_options_of_other_kinds_and_refuses_unknown_ones():
+    """The recipes' shared tokenizer section keeps pixel_patch's ``patch: 8``: the documented one-word
+    ``tokenizer.kind=conv_autoencoder`` override builds a conv autoencoder (it raised TypeError
+    "unexpected keyword argument 'patch'"); an option of no known kind is still refused, naming it."""
+    from hydra import compose, initialize_config_dir
+
+    from awp_rl import builders as B
+
+    with initialize_config_dir(config_dir=str(ROOT / "recipes" / "pusht"), version_base="1.3"):
+        cfg = compose("config", overrides=["preset=smoke", "tokenizer.kind=conv_autoencoder"])
+    assert cfg.tokenizer.patch == 8
+    tok = B.make_tokenizer(cfg)
+    assert tok.kind == "conv_autoencoder" and tok.trainable
+    tok = B.make_tokenizer({"tokenizer": {"kind": "pixel_patch", "patch": 4, "latent_channels": 16, "freeze": True}})
+    assert tok.kind == "pixel_patch" and tok.patch == 4
+    with pytest.raises(ValueError, match=r"unknown option\(s\) \['pacth'\]"):
+        B.make_tokenizer({"tokenizer": {"kind": "conv_autoencoder", "pacth": 8}})
+    with pytest.raises(ValueError, match=r"unknown option\(s\) \['temporal_padding'\]"):  # the Wan VAE's own check
+        B.make_tokenizer({"tokenizer": {"kind": "wan_vae", "patch": 8, "temporal_padding": "truncate"}})
+
+
+def test_make_trained_tokenizer_refuses_a_trainable_tokenizer_with_no_training_steps(tmp_path):
+    """tokenizer.kind=conv_autoencoder with the recipes' default tokenizer.train.steps=0 would hand
+    the policy a random, uncalibrated encoder that it then freezes: refused, naming the field; a
+    pixel-patch tokenizer (nothing to train) is returned as before."""
+    from tensordict import TensorDict
+    from torchrl.data import TensorStorage
+
+    from awp_rl import builders as B
+
+    storage = TensorStorage(TensorDict({"pixels": torch.zeros(4, 3, 16, 16, dtype=torch.uint8),
+                                        "episode": torch.zeros(4, dtype=torch.long)}, [4]))
+    cfg = {"output_dir": str(tmp_path), "env": {"name": "pusht"},
+           "tokenizer": {"kind": "conv_autoencoder", "latent_channels": 4, "downsample": 4, "base_channels": 8,
+                         "train": {"steps": 0}}}
+    with pytest.raises(ValueError, match=r"conv_autoencoder is trainable: set tokenizer\.train\.steps > 0, "
+                                         r"or the policy freezes a random encoder"):
+        B.make_trained_tokenizer(cfg, storage, progress=False)
+    cfg["tokenizer"] = {"kind": "pixel_patch", "patch": 8, "train": {"steps": 0}}
+    assert B.make_trained_tokenizer(cfg, storage, progress=False).kind == "pixel_patch"
+    assert not list(tmp_path.iterdir())  # nothing trained or saved

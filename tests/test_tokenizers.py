@@ -106,6 +106,12 @@ def test_errors_are_named():
         tok.encode(torch.zeros(1, 1, 3, 30, 32, dtype=torch.uint8))
     with pytest.raises(TypeError, match="pixels must be uint8 or floating point, got torch.int64"):
         tok.encode(torch.zeros(1, 1, 3, 32, 32, dtype=torch.int64))
+    unit = _frames(dtype=torch.float32)
+    with_nan = unit.clone()
+    with_nan[0, 0, 0, 0, 0] = float("nan")
+    for px in (unit * 255, unit * 2 - 1, with_nan):  # latents far off their range, silently
+        with pytest.raises(ValueError, match=r"float pixels must be in \[0, 1\]"):
+            tok.encode(px)
     with pytest.raises(ValueError, match="downsample must be a power of two >= 2, got 12"):
         ConvAutoencoderTokenizer(downsample=12)
     with pytest.raises(ValueError, match="patch must be >= 1, got 0"):

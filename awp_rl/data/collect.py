@@ -28,6 +28,9 @@ __all__ = ["DatasetRequestError", "collect_demonstrations", "load_demonstrations
 
 _REQUEST = "request.json"
 _EPISODES = "episodes"
+_NESTED = ("env_kwargs", "expert")  # request fields that are dicts, compared (and reported) key by key
+# request fields stored only when given: a dataset collected without one matches a request without it
+_OPTIONAL = ("expert",)
 
 
 class DatasetRequestError(FileExistsError):
@@ -40,10 +43,12 @@ class DatasetRequestError(FileExistsError):
 
 
 def _differences(there: Mapping[str, Any], here: Mapping[str, Any]) -> str:
-    """The fields of two requests that differ (``env_kwargs`` field by field, seed lists as ranges)."""
+    """The fields of two requests that differ (``env_kwargs`` and ``expert`` field by field, seed
+    lists as ranges)."""
     def flat(request):
-        out = {k: v for k, v in request.items() if k != "env_kwargs"}
-        out.update({f"env_kwargs.{k}": v for k, v in (request.get("env_kwargs") or {}).items()})
+        out = {k: v for k, v in request.items() if k not in _NESTED}
+        for field in _NESTED:
+            out.update({f"{field}.{k}": v for k, v in (request.get(field) or {}).items()})
         return out
 
     def show(value):
@@ -68,6 +73,7 @@ def collect_demonstrations(
     env_kwargs: Mapping[str, Any] | None = None,
     max_steps: int = 1000,
     overwrite: bool = False,
+    expert_kwargs: Mapping[str, Any] | None = None,
 ) -> TensorStorage:
     """Collect ``n_episodes`` expert episodes into a step-level dataset at ``path``.
 
@@ -93,6 +99,10 @@ def collect_demonstrations(
         max_steps: step limit per episode.
         overwrite: replace a dataset at ``path`` made with a different request (it is only
             replaced once the new one is complete).
+        expert_kwargs: JSON-serialisable settings of ``expert_fn`` that change the demonstrations
+            (e.g. the options it was built with), saved in the metadata as ``"expert"`` and part
+            of the request: a dataset collected by an expert with other settings is not reused.
+            Left out of the request when empty, so datasets collected without it still match.
 
     Returns:
         a memory-mapped :class:`~torchrl.data.TensorStorage` (see :func:`load_demonstrations`).
@@ -110,19 +120,23 @@ def collect_demonstrations(
     if n_episodes < 1 or len(seeds) != n_episodes:
         raise ValueError(f"need n_episodes >= 1 and one seed per episode, got n_episodes={n_episodes}, {len(seeds)} seeds")
     request = {"n_episodes": n_episodes, "seeds": seeds, "env_kwargs": env_kwargs, "max_steps": max_steps}
+    if expert_kwargs:  # only when given: requests (and datasets) without expert settings stay as they were
+        request["expert"] = dict(expert_kwargs)
     # as it reads back from the metadata (tuples become lists); fails early on non-serialisable env kwargs
     request = json.loads(json.dumps(request))
 
     if path.exists():
         meta = read_metadata(path)
-        same = {k: meta.get(k) for k in request} == request
+        # an optional field is compared also when only the dataset has it (an expert with other settings)
+        there = {k: meta.get(k) for k in dict.fromkeys([*request, *_OPTIONAL]) if k in request or k in meta}
+        same = there == request
         if resume and same:
             return read_steps(path)
         if not overwrite:
             if same:
                 raise FileExistsError(f"{path} holds a dataset of this same request and resume=False does not "
                                       "reuse it; pass overwrite=True to collect it again, or resume=True to return it")
-            raise DatasetRequestError(path, _differences({k: meta.get(k) for k in request}, request))
+            raise DatasetRequestError(path, _differences(there, request))
 
     lock = _lock(path)  # two collections into one path would overwrite each other's episodes
     try:

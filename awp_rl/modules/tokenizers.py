@@ -21,6 +21,11 @@ def to_unit(pixels: torch.Tensor) -> torch.Tensor:
         return pixels.float() / 255.0
     if not pixels.is_floating_point():
         raise TypeError(f"pixels must be uint8 or floating point, got {pixels.dtype}")
+    if pixels.numel():
+        low, high = float(pixels.amin()), float(pixels.amax())
+        if not (-1e-3 <= low and high <= 1 + 1e-3):  # NaN fails too
+            raise ValueError(f"float pixels must be in [0, 1], got values in [{low:.4g}, {high:.4g}]; "
+                             "pass uint8 0..255 frames, or divide by 255")
     return pixels
 
 
@@ -173,6 +178,9 @@ TOKENIZERS: dict[str, type[Tokenizer]] = {
 }
 
 
+WAN_VAE_OPTIONS = ("config", "pretrained_path", "temporal_pad", "freeze")  # what make_tokenizer hands on
+
+
 def make_tokenizer(config: dict[str, Any]) -> Tokenizer:
     """Build a tokenizer from its :meth:`Tokenizer.config` dict.
 
@@ -184,10 +192,9 @@ def make_tokenizer(config: dict[str, Any]) -> Tokenizer:
     if kind == "wan_vae":
         from awp_rl.modules.wan_vae import WanVAETokenizer
 
-        known = ("config", "pretrained_path", "temporal_pad", "freeze")
-        unknown = sorted(set(config) - set(known))
+        unknown = sorted(set(config) - set(WAN_VAE_OPTIONS))
         if unknown:  # e.g. a misspelt "temporal_pad" would have been dropped silently
-            raise ValueError(f"wan_vae tokenizer: unknown option(s) {unknown}; expected a subset of {list(known)}")
+            raise ValueError(f"wan_vae tokenizer: unknown option(s) {unknown}; expected a subset of {list(WAN_VAE_OPTIONS)}")
         return WanVAETokenizer(**config)
     if kind not in TOKENIZERS:
         raise ValueError(f"unknown tokenizer kind {kind!r}; expected one of {sorted(TOKENIZERS) + ['wan_vae']}")

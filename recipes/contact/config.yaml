@@ -24,16 +24,17 @@ data:
   first_seed: 100000       # evaluation seeds 0 .. 99999
   path: ${output_dir}/demos
   in_memory: true
-  expert: {}               # ContactExpert arguments (target_force, speed, tare, ...)
+  expert: {}               # ContactExpert arguments (target_force, speed, tare, ...); those differing from its
+                           # defaults are part of the dataset's request: other settings recollect the demos
   normalizers:
     action: minmax
     state: minmax
     force: {type: quantile, q_low: 0.01, q_high: 0.99}   # paper: quantile scaling for force
 
 tokenizer:
-  kind: pixel_patch
-  patch: 8
-  train: {steps: 0, batch_size: 64, lr: 1.0e-3}
+  kind: pixel_patch        # pixel_patch (no training) | conv_autoencoder (needs train.steps > 0)
+  patch: 8                 # pixel_patch's; ignored by the other kinds
+  train: {steps: 0, batch_size: 64, lr: 1.0e-3}   # conv_autoencoder: steps > 0 required (0 stops: a random encoder)
 
 model:
   preset: tiny

@@ -29,10 +29,11 @@ data:
   normalizers: {action: minmax, state: minmax}
 
 tokenizer:                 # E(.): kind + arguments of awp_rl.modules.tokenizers.make_tokenizer
-  kind: pixel_patch        # pixel_patch (no training) | conv_autoencoder (trained below)
-  patch: 8
+  kind: pixel_patch        # pixel_patch (no training) | conv_autoencoder (trained below: needs train.steps > 0)
+  patch: 8                 # pixel_patch's; ignored by the other kinds (tokenizer.kind=conv_autoencoder alone works)
   train:                   # only for trainable tokenizers
-    steps: 0
+    steps: 0               # conv_autoencoder needs steps > 0 (e.g. tokenizer.train.steps=2000): with 0 the run stops
+                           # with an error rather than freeze a random encoder; unused by pixel_patch
     batch_size: 64
     lr: 1.0e-3
 

@@ -320,7 +320,8 @@ class Trainer:
                                "train/lr": self.optimizer.param_groups[0]["lr"],
                                **{f"train/{k}": v / n_window for k, v in parts.items()}})
                     window, parts, t_window, n_window = [], {}, time.perf_counter(), 0
-                if self.checkpoint_every and self.step % self.checkpoint_every == 0 and self.step < self.steps:
+                if (self.checkpoint_every and self.checkpoint_dir is not None  # None: never written
+                        and self.step % self.checkpoint_every == 0 and self.step < self.steps):
                     self.save()
         if self.checkpoint_dir is not None:
             self.save()

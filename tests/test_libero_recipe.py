@@ -201,3 +201,43 @@ def test_the_data_cache_follows_the_key_map_and_the_wrist_camera_setting(tmp_pat
     assert views(_cfg(*base, "+data.key_map={observation.images.wrist_image: null}")) == ("pixels",)
     assert views(_cfg(*base)) == ("pixels", "pixels_wrist")  # converted again, not the cache of the run before
     assert views(_cfg(*base), wrist_camera=False) == ("pixels",)
+
+
+def test_resume_continues_the_windows_exactly(tmp_path):
+    """LiberoWindows hands the trainer its sampler's generator and batch size: 2 steps + checkpoint +
+    a resumed run of 2 more == 4 straight steps (the sampler's RNG is saved and restored), and the
+    samples/s count the real batch size."""
+    recipe = _recipe()
+    from awp_rl.builders import (make_loss, make_normalizers, make_optimizer, make_sampler, make_scheduler,
+                                 make_tokenizer)
+    from awp_rl.training import Trainer
+
+    ds = _write_fake_libero(tmp_path / "ds")
+    cfg = _cfg(f"data.path={ds}", f"output_dir={tmp_path / 'out'}", f"text.embeddings={_text_file(tmp_path)}",
+               "eval.enabled=false", *TINY)
+    storage = recipe.load_libero_data(cfg, progress=False)
+    dims = recipe.data_dims(storage)
+    text, tasks = recipe.load_task_text(cfg), recipe._task_strings(ds)
+
+    def trainer(steps, checkpoint_dir):
+        torch.manual_seed(0)
+        policy = recipe.make_libero_policy(cfg, dims, make_tokenizer(cfg), make_normalizers(cfg, storage), 16)
+        optimizer = make_optimizer(cfg, policy.parameters())
+        windows = recipe.LiberoWindows(make_sampler(cfg, storage), storage, 32, dims["views"], text, tasks)
+        return Trainer(policy, make_loss(cfg, policy), windows, optimizer, steps=steps, ema_decay=0.9, log_every=1,
+                       scheduler=make_scheduler(cfg, optimizer, 4), checkpoint_dir=checkpoint_dir, progress=False)
+
+    straight = trainer(4, None)
+    straight_hist = straight.train().history
+    trainer(2, tmp_path / "ckpt").train()
+    resumed = trainer(4, tmp_path / "ckpt")
+    assert resumed.resume() and resumed.step == 2
+    resumed_hist = resumed.train().history
+    assert [s for s, _ in resumed_hist] == [3, 4]
+    assert [v for _, v in resumed_hist] == pytest.approx([v for s, v in straight_hist if s > 2], rel=1e-5)
+    saved = torch.load(tmp_path / "ckpt" / "last.pt", weights_only=True)["extra"]["trainer"]["rng"][0]
+    assert "sampler" in saved
+    assert straight.sampler.generator is straight.sampler.sampler.generator
+    assert straight._batch_size() == cfg.train.batch_size == 2
+    # the tokenizer-frame helper builds one without a sampler
+    assert recipe.LiberoWindows(None, None, 32, ("pixels",)).generator is None

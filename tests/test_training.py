@@ -54,7 +54,7 @@ def _storage(n_episodes: int = 3, length: int = 20, seed: int = 0) -> TensorStor
     return TensorStorage(data)
 
 
-def _trainer(cfg, storage, tmp_path=None, logger=None, steps=None):
+def _trainer(cfg, storage, tmp_path=None, logger=None, steps=None, checkpoint_every=0):
     norms = B.make_normalizers(cfg, storage)
     policy = B.make_policy(cfg, normalizers=norms)
     loss = B.make_loss(cfg, policy)
@@ -62,7 +62,8 @@ def _trainer(cfg, storage, tmp_path=None, logger=None, steps=None):
     torch.manual_seed(123)
     return Trainer(policy, loss, B.make_sampler(cfg, storage), opt, steps=steps or int(cfg.train.steps),
                    scheduler=B.make_scheduler(cfg, opt), ema_decay=0.9, log_every=1, progress=False,
-                   checkpoint_dir=None if tmp_path is None else tmp_path / "ckpt", logger=logger)
+                   checkpoint_dir=None if tmp_path is None else tmp_path / "ckpt", logger=logger,
+                   checkpoint_every=checkpoint_every)
 
 
 # ------------------------------------------------------------------------------------- schedule
@@ -415,3 +416,14 @@ def test_resume_takes_this_runs_learning_rate(tmp_path):
     assert same.optimizer.param_groups[0]["lr"] == pytest.approx(1e-3 * fn(3))
     lower.train()
     assert lower.optimizer.param_groups[0]["lr"] == pytest.approx(1e-4 * fn(6))
+
+
+def test_checkpoint_every_without_a_checkpoint_dir_writes_nothing():
+    """checkpoint_dir=None means no checkpoint is written, checkpoint_every included (the periodic save
+    used to raise at step checkpoint_every, after that step's training time was spent)."""
+    cfg = _cfg(**{"train.steps": 4})
+    trainer = _trainer(cfg, _storage(), checkpoint_every=2)
+    summary = trainer.train()
+    assert summary.steps == 4 and [s for s, _ in summary.history] == [1, 2, 3, 4]
+    with pytest.raises(ValueError, match="no checkpoint_dir"):
+        trainer.save()  # an explicit save without a path still says why

@@ -197,6 +197,15 @@ class LiberoWindows:
             for e, t in zip(episode, task):
                 self.text_of_episode[e] = row[int(t)]
 
+    # the wrapped sampler's, so Trainer saves / restores its RNG on resume and counts samples per step
+    @property
+    def generator(self):
+        return getattr(self.sampler, "generator", None)
+
+    @property
+    def batch_size(self):
+        return getattr(self.sampler, "batch_size", 1)
+
     def _resize(self, frames: torch.Tensor) -> torch.Tensor:
         if tuple(frames.shape[-2:]) == (self.image_size, self.image_size):
             return frames

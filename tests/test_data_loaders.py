@@ -4,6 +4,10 @@ from __future__ import annotations
 import importlib.util
 import io
 import json
+import sys
+import types
+from fractions import Fraction
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -244,3 +248,127 @@ def test_lerobot_second_wrist_camera_gets_its_own_key(tmp_path):
     with pytest.raises(ValueError, match=r"'observation.image' and 'observation.images.cam_left_wrist' both map to "
                                          r"the key 'pixels'"):
         load_lerobot(root, progress=False, key_map={"observation.images.cam_left_wrist": "pixels"})
+
+
+# ---------------------------------------------------------------------------------------------
+class _FakeVideo:
+    """A stand-in for PyAV (``av.open(path)``): each file holds ``frames[path name]`` frames at 10 fps,
+    with a keyframe every 4 frames; a frame's pixel (0, 0, 0) is its number in the file. Counts the
+    files opened, the frames decoded and the frames converted to arrays."""
+
+    def __init__(self, frames: dict, seek_overshoots: bool = False, shift: float = 0.0):
+        self.frames, self.seek_overshoots, self.shift = frames, seek_overshoots, shift
+        self.opens = self.decoded = self.converted = 0
+        self.module = types.SimpleNamespace(open=self.open)
+
+    def open(self, path):
+        fake, n = self, self.frames[Path(path).name]
+
+        class Frame:
+            def __init__(self, i):
+                self.i, self.pts, self.time_base = i, i * 1000 + round(fake.shift * 10000), Fraction(1, 10000)
+
+            def to_ndarray(self, format):
+                assert format == "rgb24"
+                fake.converted += 1
+                img = np.zeros((6, 5, 3), np.uint8)
+                img[0, 0, 0] = self.i
+                return img
+
+        class Container:
+            start = 0
+
+            def __enter__(self):
+                fake.opens += 1
+                return self
+
+            def __exit__(self, *exc):
+                return False
+
+            def seek(self, offset):  # microseconds; lands on the keyframe at or before (or past it)
+                frame = int(offset / 1e6 * 10 + 1e-9)
+                self.start = min(n, frame - frame % 4 + (4 if fake.seek_overshoots else 0))
+
+            def decode(self, video):
+                for i in range(self.start, n):
+                    fake.decoded += 1
+                    yield Frame(i)
+
+        return Container()
+
+
+def _write_lerobot_v3_video(root):
+    """The v3.0 dataset of _write_lerobot with one mp4 holding the three episodes (data file 0: episodes
+    0 and 1, file 1: episode 2)."""
+    root = _write_lerobot(root, "v3.0", video=True)
+    starts = np.concatenate([[0], np.cumsum(LENGTHS)[:-1]])
+    k = "observation.image"
+    pq.write_table(pa.table({"episode_index": [0, 1, 2], "length": LENGTHS, "data/chunk_index": [0] * 3,
+                             "data/file_index": [0, 0, 1], f"videos/{k}/chunk_index": [0] * 3,
+                             f"videos/{k}/file_index": [0] * 3, f"videos/{k}/from_timestamp": (starts / 10).tolist()}),
+                   root / "meta" / "episodes" / "chunk-000" / "file-000.parquet")
+    (root / "videos" / k / "chunk-000").mkdir(parents=True)
+    (root / "videos" / k / "chunk-000" / "file-000.mp4").write_bytes(b"")
+    return root
+
+
+@pytest.mark.parametrize("seek_overshoots", [False, True])
+def test_lerobot_v3_video_decodes_each_file_once_per_data_file(tmp_path, monkeypatch, seek_overshoots):
+    """A v3.0 mp4 holds many episodes: it is decoded once for all the episodes of a data file (not once
+    per episode), from the keyframe before the first wanted frame to the last one, and only the picked
+    frames are converted. A seek that lands past its target decodes from the start instead."""
+    fake = _FakeVideo({"file-000.mp4": 20}, seek_overshoots=seek_overshoots)  # 11 frames past the data
+    monkeypatch.setitem(sys.modules, "av", fake.module)
+    data = load_lerobot(_write_lerobot_v3_video(tmp_path / "ds"), progress=False)[:]
+    assert data["pixels"].shape == (9, 3, 6, 5) and data["pixels"][:, 0, 0, 0].tolist() == list(range(9))
+    assert fake.opens == (3 if seek_overshoots else 2) and fake.converted == 9
+    # data file 0 (episodes 0, 1: 0.0 … 0.6 s) decodes frames 0 … 7 (7 is past the end), data file 1
+    # (episode 2: 0.7, 0.8 s) seeks to the keyframe 4 and decodes 4 … 9
+    assert fake.decoded == 8 + (1 + 10 if seek_overshoots else 6)
+
+
+def test_lerobot_v2_video_picks_the_nearest_frame_within_half_a_frame(tmp_path, monkeypatch):
+    fake = _FakeVideo({f"episode_{e:06d}.mp4": n for e, n in enumerate(LENGTHS)}, shift=0.04)  # pts 40 ms late
+    monkeypatch.setitem(sys.modules, "av", fake.module)
+    root = _write_lerobot(tmp_path / "ds", "v2.1", video=True)
+    for e in range(len(LENGTHS)):
+        f = root / "videos" / "chunk-000" / "observation.image" / f"episode_{e:06d}.mp4"
+        f.parent.mkdir(parents=True, exist_ok=True)
+        f.write_bytes(b"")
+    data = load_lerobot(root, progress=False)[:]
+    assert data["pixels"][:, 0, 0, 0].tolist() == data["frame_index"].tolist() == [0, 1, 2, 0, 1, 2, 3, 0, 1]
+    assert fake.opens == 3
+
+
+@pytest.mark.parametrize("n_frames, shift, episode, timestamp", [(6, 0.0, 1, "0.3000"), (20, 0.06, 0, "0.0000")])
+def test_lerobot_video_frame_beyond_half_a_frame_is_refused(tmp_path, monkeypatch, n_frames, shift, episode, timestamp):
+    """A video shorter than its timestamps (the last frame used to repeat), or frames 60 ms off at
+    10 fps, raise naming the episode and the timestamp instead of taking a frame of another time."""
+    fake = _FakeVideo({"file-000.mp4": n_frames}, shift=shift)
+    monkeypatch.setitem(sys.modules, "av", fake.module)
+    root = _write_lerobot_v3_video(tmp_path / "ds")
+    with pytest.raises(ValueError, match=rf"no frame within 0.05 s .* of timestamp {timestamp} s of episode {episode}"):
+        load_lerobot(root, progress=False)
+
+
+def test_lerobot_key_map_nested_key_as_list(tmp_path):
+    """A nested key written as a list (as YAML / JSON can only write it) is the tuple key."""
+    storage = load_lerobot(_write_lerobot(tmp_path / "ds", "v2.1"), tmp_path / "out", progress=False,
+                           key_map={"next.reward": ["next", "r"]})
+    data = storage[:]
+    assert data["next", "r"].shape == (sum(LENGTHS), 1) and ("next", "reward") not in data.keys(include_nested=True)
+    assert read_metadata(tmp_path / "out")["key_map"] == {"next.reward": ["next", "r"]}
+
+
+def test_lerobot_string_column_names_the_column(tmp_path):
+    root = _write_lerobot(tmp_path / "ds", "v2.1")
+    info = json.loads((root / "meta" / "info.json").read_text())
+    info["features"]["language_instruction"] = {"dtype": "string", "shape": [1]}
+    (root / "meta" / "info.json").write_text(json.dumps(info))
+    for f in sorted((root / "data" / "chunk-000").glob("*.parquet")):
+        table = pq.read_table(f)
+        pq.write_table(table.append_column("language_instruction", pa.array(["push"] * table.num_rows)), f)
+    with pytest.raises(ValueError, match=r"'language_instruction' holds string values.*"
+                                         r"key_map=\{'language_instruction': None\}"):
+        load_lerobot(root, progress=False)
+    assert len(load_lerobot(root, key_map={"language_instruction": None}, progress=False)) == sum(LENGTHS)

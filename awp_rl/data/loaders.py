@@ -256,7 +256,7 @@ def _data_files(root: Path, info: dict, version: str, episodes: list[dict]) -> l
     return files
 
 
-def _column_tensor(column, feature: dict | None) -> torch.Tensor:
+def _column_tensor(column, feature: dict | None, name: str = "?") -> torch.Tensor:
     pa = require("pyarrow", "the LeRobot loader")
     column = column.combine_chunks() if hasattr(column, "combine_chunks") else column
     n = len(column)
@@ -266,6 +266,9 @@ def _column_tensor(column, feature: dict | None) -> torch.Tensor:
         array = values.reshape(n, *shape)
     else:
         array = column.to_numpy(zero_copy_only=False)
+    if array.dtype.kind in "OUSV":  # strings, bytes, structs: no tensor of these
+        raise ValueError(f"LeRobot column {name!r} holds {column.type} values, not numbers; drop it with "
+                         f"key_map={{{name!r}: None}}")
     tensor = torch.from_numpy(np.array(array))  # a writable copy (arrow buffers are read-only)
     if tensor.dtype == torch.float64:
         tensor = tensor.float()
@@ -285,14 +288,23 @@ def _decode_images(column, name: str) -> torch.Tensor:
 
 
 def _decode_videos(root: Path, info: dict, version: str, key: str, table, episodes: dict[int, dict]) -> torch.Tensor:
+    """The frames of the video feature ``key`` at the rows of ``table`` (``[N, 3, H, W]`` uint8).
+
+    Each video file is decoded once for all the rows it holds (a v3.0 file holds many episodes),
+    from the keyframe before its first wanted time to its last; a row gets the frame nearest to its
+    timestamp, which must lie within half a frame period (``1 / (2·fps)``, ``fps`` of ``info.json``).
+    """
     av = require("av", f"decoding the LeRobot video feature '{key}' (or convert the dataset to image features)")
     template = info.get("video_path")
     if template is None:
         raise KeyError(f"{root}: meta/info.json has no 'video_path' for the video feature '{key}'")
     ep_col = table.column("episode_index").to_numpy()
     ts_col = table.column("timestamp").to_numpy()
-    out = []
-    for i in np.unique(ep_col):  # frames are ordered by index, so episodes are contiguous
+    fps = info.get("fps")
+    tol = 0.5 / float(fps) if fps else float("inf")
+    wanted = np.zeros(len(ep_col), dtype=np.float64)  # the time of each row in its video file
+    rows_of_file: dict[Path, list[np.ndarray]] = {}
+    for i in np.unique(ep_col):
         meta = episodes[int(i)]
         if version.startswith("v2"):
             chunk = int(i) // int(info.get("chunks_size", 1000))
@@ -304,13 +316,73 @@ def _decode_videos(root: Path, info: dict, version: str, key: str, table, episod
             offset = float(meta[f"videos/{key}/from_timestamp"])
         if not f.is_file():
             raise FileNotFoundError(f"{root}: missing video file {f.relative_to(root)} of episode {int(i)}")
-        with av.open(str(f)) as container:
-            decoded = [(float(fr.pts * fr.time_base), fr.to_ndarray(format="rgb24")) for fr in container.decode(video=0)]
-        times = np.array([t for t, _ in decoded])
-        wanted = ts_col[ep_col == i] + offset
-        pick = np.abs(times[None, :] - wanted[:, None]).argmin(1)  # nearest decoded frame
-        out.append(np.stack([decoded[j][1] for j in pick]))
-    return _to_uint8_chw(np.concatenate(out), 1.0)
+        rows = np.flatnonzero(ep_col == i)
+        wanted[rows] = ts_col[rows] + offset
+        rows_of_file.setdefault(f, []).append(rows)
+    frames: list = [None] * len(ep_col)
+    for f, groups in rows_of_file.items():
+        rows = np.concatenate(groups)
+        picked, distance = _frames_near(av, f, wanted[rows], tol)
+        far = np.flatnonzero(~(distance <= tol))
+        if len(far):
+            r = rows[far[0]]
+            nearest = (f"the nearest is {distance[far[0]]:.4g} s away" if np.isfinite(distance[far[0]])
+                       else "none was decoded near it")
+            raise ValueError(
+                f"{root}: video {f.relative_to(root)} ('{key}') has no frame within {tol:.4g} s (half a frame at "
+                f"{fps} fps) of timestamp {float(ts_col[r]):.4f} s of episode {int(ep_col[r])} ({nearest}; "
+                f"{len(far)} timestamp(s) of this file in all)")
+        for r, frame in zip(rows.tolist(), picked):
+            frames[r] = frame
+    return _to_uint8_chw(np.stack(frames), 1.0)
+
+
+def _frames_near(av, path: Path, times: np.ndarray, tol: float) -> tuple[list, np.ndarray]:
+    """Decode ``path`` once: the frame nearest to each of ``times`` (seconds) among those within
+    ``tol`` of it (the first of equally near ones), and its distance (``inf``: none within ``tol``).
+
+    Only those frames are converted and kept. Decoding starts at the keyframe before
+    ``min(times) - tol`` (from the beginning if the seek lands past it) and stops after
+    ``max(times) + tol``.
+    """
+    order = np.argsort(times, kind="stable")
+    sorted_t = times[order]
+    best = np.full(len(times), np.inf)
+    which = np.full(len(times), -1)
+    kept: list = []
+    first, stop = float(sorted_t[0]) - tol, float(sorted_t[-1]) + tol
+
+    def scan(seek_to: float | None) -> bool:
+        with av.open(str(path)) as container:
+            if seek_to is not None:
+                container.seek(int(seek_to * 1_000_000))  # AV_TIME_BASE units; the keyframe at or before
+            for n, frame in enumerate(container.decode(video=0)):
+                t = float(frame.pts * frame.time_base)
+                if n == 0 and seek_to is not None and t > seek_to:
+                    return False  # landed past the start: frames before it could be missing
+                if t > stop:
+                    break
+                lo = int(np.searchsorted(sorted_t, t - tol, side="left"))
+                hi = int(np.searchsorted(sorted_t, t + tol, side="right"))
+                if lo == hi:
+                    continue
+                d = np.abs(sorted_t[lo:hi] - t)
+                better = d < best[lo:hi]
+                if better.any():
+                    kept.append(frame.to_ndarray(format="rgb24"))
+                    idx = np.arange(lo, hi)[better]
+                    best[idx], which[idx] = d[better], len(kept) - 1
+        return True
+
+    if not (first > 0 and scan(first)):
+        scan(None)
+    picked: list = [None] * len(times)
+    distance = np.full(len(times), np.inf)
+    for j, i in enumerate(order.tolist()):
+        distance[i] = best[j]
+        if which[j] >= 0:
+            picked[i] = kept[which[j]]
+    return picked, distance
 
 
 def load_lerobot(
@@ -330,7 +402,9 @@ def load_lerobot(
     ``observation.images.top``) → ``pixels`` (first camera), ``pixels_wrist`` (the first camera
     named ``*wrist*``), ``pixels_<name>`` (others), as uint8 ``[3, H, W]``; ``next.reward`` /
     ``next.done`` / ``next.success`` → ``("next", ...)``; other ``observation.x`` → ``x``;
-    ``frame_index``, ``index``, ``timestamp``, ``task_index`` are kept.
+    ``frame_index``, ``index``, ``timestamp``, ``task_index`` are kept. A video feature's step takes
+    the frame nearest to its timestamp; none within half a frame period (``1 / (2·fps)``) raises
+    ``ValueError``. Nested keys may be given as lists (``["next", "reward"]``, as YAML writes them).
 
     Args:
         root: the dataset directory (holding ``meta/info.json``).
@@ -361,8 +435,10 @@ def load_lerobot(
     if expected and expected != n_steps:
         raise ValueError(f"{root}: episode metadata lists {expected} frames, the data files hold {n_steps}")
 
+    # a nested key written as a list (the only way in YAML / JSON) is a tuple key
+    key_map = {c: (tuple(k) if isinstance(k, list) else k) for c, k in (key_map or {}).items()}
     mapping = {c: _default_key(c, cameras) for c in features}
-    mapping.update(key_map or {})
+    mapping.update(key_map)
     _check_unique_keys(mapping)
     required = ["episode_index", "frame_index", "index", "timestamp", "action"]
     obs_keys = [k for c, k in mapping.items() if k is not None and (c.startswith("observation.") or c in cameras)]
@@ -391,7 +467,7 @@ def load_lerobot(
                 if feature.get("dtype") == "image":
                     value = _decode_images(table.column(column), column)
                 else:
-                    value = _column_tensor(table.column(column), feature)
+                    value = _column_tensor(table.column(column), feature, column)
                     if isinstance(key, tuple) and key[0] == "next" and value.ndim == 1:
                         value = value[:, None]  # per-step reward / done / success as [1]
                 td.set(key, value)

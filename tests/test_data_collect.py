@@ -293,3 +293,34 @@ def test_resume_false_on_a_dataset_of_the_same_request_says_why(tmp_path):
     storage = collect_demonstrations(CountingPixelEnv, expert, 1, path, seeds=0, progress=False, resume=False,
                                      overwrite=True)
     assert len(storage) == 3
+
+
+def test_overwrite_interrupted_between_the_two_renames_keeps_the_old_dataset(tmp_path, monkeypatch):
+    """write_steps(overwrite=True) moves the old dataset aside before renaming the new one in; if that
+    second rename fails (or is interrupted), the old dataset is put back instead of being left only
+    in ``<path>.old-<pid>``, and no temporary directory is left."""
+    import os
+
+    from awp_rl.data import storage as storage_mod
+    from awp_rl.data.storage import read_steps, write_steps
+
+    path = tmp_path / "ds"
+    chunk = lambda v: TensorDict(episode=torch.tensor([0, 0, 1]), action=torch.full((3, 2), float(v)),  # noqa: E731
+                                 batch_size=[3])
+    write_steps(path, [chunk(1)], 3)
+    real, calls = os.replace, []
+
+    def flaky(src, dst):
+        calls.append((src, dst))
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+        return real(src, dst)
+
+    monkeypatch.setattr(storage_mod.os, "replace", flaky)
+    with pytest.raises(KeyboardInterrupt):
+        write_steps(path, [chunk(3)], 3, overwrite=True)
+    monkeypatch.undo()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["ds"]
+    assert read_steps(path)[:]["action"].unique().tolist() == [1.0]
+    write_steps(path, [chunk(3)], 3, overwrite=True)  # a later overwrite still works
+    assert read_steps(path)[:]["action"].unique().tolist() == [3.0]

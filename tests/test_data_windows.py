@@ -231,3 +231,19 @@ def test_a_full_storage_without_a_cursor_is_not_a_ring(tmp_path):
         actions = window["action"][~window["action_is_pad"]][:, 0].long()
         assert len({int(ids[j]) for j in states.tolist() + actions.tolist()}) == 1  # one episode
         assert (states.diff() >= 0).all() and (actions.diff() > 0).all()
+
+
+def test_a_mapping_of_keys_takes_a_single_string_as_one_key():
+    """keys={"history": "state"} reads 'state' (tuple("state") used to split it into characters, and the
+    windows silently had no history); sequences (a YAML list) are taken as they are."""
+    storage = _storage(_make_steps())
+    assert make_window_sampler(storage, 2, 4, keys={"history": "state"}).keys == WindowKeys(history=("state",))
+    assert make_window_sampler(storage, 2, 4, keys={"history": ["state", "force"]}).keys.history == ("state", "force")
+    batch = make_window_sampler(storage, 2, 4, keys={"history": "state", "static": "pixels"}, batch_size=2,
+                                seed=0).sample()
+    assert batch["state"].shape == (2, 2, 2) and "force" not in batch.keys() and batch["pixels"].shape == (2, 3, 4, 4)
+    same = make_window_sampler(storage, 2, 4, keys=WindowKeys(history=("state",), static=("pixels",)), batch_size=2,
+                               seed=0).sample()
+    assert (batch == same).all()
+    assert WindowKeys(history="state", future=["next_pixels"], action=["next", "a"]) == WindowKeys(
+        history=("state",), future=("next_pixels",), action=("next", "a"))  # the dataclass itself too

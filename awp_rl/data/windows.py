@@ -69,6 +69,13 @@ class WindowKeys:
     chunk_next: tuple[NestedKey, ...] = (("next", "force"),)
     static: tuple[NestedKey, ...] = ("text_embedding",)
 
+    def __post_init__(self):  # a role's keys as a tuple; a single string is one key (tuple("state") splits it)
+        for role in ("history", "future", "chunk_next", "static"):
+            value = getattr(self, role)
+            object.__setattr__(self, role, (value,) if isinstance(value, str) else tuple(value))
+        if isinstance(self.action, list):  # a nested key from YAML
+            object.__setattr__(self, "action", tuple(self.action))
+
 
 @dataclass(frozen=True)
 class _Source:
@@ -135,7 +142,7 @@ class WindowSampler:
                 f"{future_frames}·{frame_stride} > horizon = {horizon}"
             )
         if isinstance(keys, Mapping):
-            keys = replace(WindowKeys(), **{k: tuple(v) if k != "action" else v for k, v in keys.items()})
+            keys = replace(WindowKeys(), **keys)  # WindowKeys makes each role's keys a tuple
         self.storage = storage
         self.history, self.horizon = int(history), int(horizon)
         self.future_frames, self.frame_stride = int(future_frames), int(frame_stride)

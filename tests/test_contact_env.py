@@ -197,3 +197,19 @@ class TestExpert:
         td = _make_env(seed=1, history=2).rollout(200, ContactExpert())
         assert td["force"].shape[-2:] == (2, 6)
         assert td["next", "is_success"][-1].item()
+
+
+def test_renders_when_another_awp_rl_module_imported_mujoco_first():
+    """``awp_rl.data`` (and .evaluation, .envs.pusht ...) import torchrl.envs, which imports mujoco and
+    fixes its GL backend: the package sets the headless default before any submodule, so a user's
+    script that imports them first still renders (it failed with MUJOCO_GL unset)."""
+    import subprocess
+    import sys
+
+    code = ("import awp_rl.data\n"
+            "from awp_rl.envs.contact import make_contact_env\n"
+            "print(tuple(make_contact_env(render=True, image_size=16).reset()['pixels'].shape))\n")
+    env = {k: v for k, v in os.environ.items() if k not in ("MUJOCO_GL", "PYOPENGL_PLATFORM")}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.strip().splitlines()[-1] == "(3, 16, 16)"

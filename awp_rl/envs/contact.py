@@ -46,7 +46,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Mapping, Sequence
 
-os.environ.setdefault("MUJOCO_GL", "egl")  # before mujoco is imported
+import awp_rl  # noqa: E402,F401  (sets MUJOCO_GL=egl before mujoco is imported)
 
 import numpy as np
 import torch
@@ -315,9 +315,11 @@ class ContactWipeEnv(EnvBase):
             try:
                 self._renderer = mujoco.Renderer(self.model, self.image_size, self.image_size)
             except Exception as err:  # the GL backend is fixed when mujoco is first imported
+                first = (" mujoco was imported before awp_rl (e.g. through torchrl.envs), with MUJOCO_GL unset;"
+                         if awp_rl.MUJOCO_IMPORTED_FIRST else "")
                 raise RuntimeError(
-                    f"offscreen rendering failed with MUJOCO_GL={os.environ.get('MUJOCO_GL')!r}; "
-                    "set MUJOCO_GL=egl (or osmesa) before mujoco is first imported, "
+                    f"offscreen rendering failed with MUJOCO_GL={os.environ.get('MUJOCO_GL')!r};{first} "
+                    "export MUJOCO_GL=egl (or osmesa) in the shell, or import awp_rl before torchrl/mujoco, "
                     "or use render=False"
                 ) from err
         self._renderer.update_scene(self.data, camera=camera)

@@ -63,9 +63,10 @@ TASKS = ("pusht", "contact")
 
 # per task: data sizes, the camera keys the policy reads, and the default normalisers
 _TASK_INFO = {
-    "pusht": {"action_dim": 2, "state_dim": 2, "force_dim": None, "views": ("pixels",),
+    "pusht": {"action_dim": 2, "state_dim": 2, "force_dim": None, "views": ("pixels",), "score_key": None,
               "normalizers": {"action": "minmax", "state": "minmax"}},
     "contact": {"action_dim": 3, "state_dim": 3, "force_dim": 6, "views": ("pixels", "pixels_wrist"),
+                "score_key": "coverage",  # its reward is the coverage's increase per step
                 "normalizers": {"action": "minmax", "state": "minmax",
                                 "force": {"type": "quantile", "q_low": 0.01, "q_high": 0.99}}},
 }
@@ -144,6 +145,18 @@ def task_dims(cfg: Any) -> dict[str, Any]:
             raise ValueError(f"env.cameras must be a non-empty subset of {tuple(_CONTACT_CAMERA_KEYS)}, got {cams}")
         info["views"] = tuple(_CONTACT_CAMERA_KEYS[c] for c in cams)
     return info
+
+
+def score_key(cfg: Any) -> str | None:
+    """The entry whose per-episode maximum is the score: ``eval.score_key``, else the task's
+    (PushT ``None``: the reward; contact ``"coverage"`` — its reward is the increase per step, so
+    its maximum would score the best single step). An explicit ``null`` means the reward.
+
+    >>> score_key({"env": {"name": "contact"}}), score_key({"env": {"name": "contact"}, "eval": {"score_key": None}})
+    ('coverage', None)
+    """
+    cfg = as_config(cfg)
+    return _get_or_null(cfg, "eval.score_key", _TASK_INFO[_task(cfg)]["score_key"])
 
 
 # --------------------------------------------------------------------------------------------- env
@@ -694,12 +707,12 @@ def make_methods(cfg: Any, policy, storage=None) -> dict[str, Any]:
         # the paper's protocol per domain on a copy of the pre-trained policy: the first
         # adapt_fraction of the seeds adapt online (LoRA, mode-II loss), the rest run frozen
         n = int(_get(cfg, "eval.n_episodes", 20))
-        score_key = _get(cfg, "eval.score_key", None)
-        extra = {"reward_key": score_key} if score_key else {}  # trials scored like the other rows
+        key = score_key(cfg)
+        extra = {"reward_key": key} if key else {}  # trials scored like the other rows
         method = adaol_method(
             policy, adapt_trials=int(round(float(_get(cfg, "eval.adaol.adapt_fraction", 0.5)) * n)),
             hook_kwargs=_plain(_get(cfg, "eval.adaol.hook", {})) or {}, **extra)
-        if score_key:
+        if key:
             inner = method.evaluate
 
             def evaluate(*args, score_key=None, **kwargs):  # the protocol scores by reward_key instead
@@ -722,7 +735,7 @@ def run_evaluation(cfg: Any, methods: Mapping[str, Any], *, progress: bool = Tru
     """Evaluate ``methods`` in every domain of ``eval.domains`` on :func:`eval_seeds` (plus the random
     baseline when ``eval.random_baseline``): a list of :class:`~awp_rl.evaluation.SuiteRow`.
 
-    The score is the per-episode maximum of the reward (PushT) or of ``eval.score_key`` (the
+    The score is the per-episode maximum of the reward (PushT) or of :func:`score_key` (the
     contact task: ``coverage``, the erased fraction). ``eval.sample_seed`` seeds the policies' sampling
     noise (AWP rows; the AdaOL trial ``i`` uses ``sample_seed + i``): another value re-evaluates the
     same weights with another noise draw.
@@ -758,7 +771,7 @@ def run_evaluation(cfg: Any, methods: Mapping[str, Any], *, progress: bool = Tru
         max_steps=int(_get(cfg, "eval.max_steps", _get(cfg, "env.max_steps", 300))),
         num_envs=int(_get(cfg, "eval.num_envs", 1)), include_random=bool(_get(cfg, "eval.random_baseline", True)),
         progress=progress, demo_seeds=range(demo_first, demo_first + int(_get(cfg, "data.n_episodes", 40))),
-        score_key=_get(cfg, "eval.score_key", None), on_row=on_row, completed=completed,
+        score_key=score_key(cfg), on_row=on_row, completed=completed,
         sample_seed=int(_get(cfg, "eval.sample_seed", 0)),
     )
 
@@ -774,8 +787,10 @@ def write_report(cfg: Any, rows, meta: Mapping[str, Any] | None = None,
     name = str(_get(cfg, "name", "run"))
     out = Path(_get(cfg, "results_dir", "results"))
     meta = {**dict(meta or {}), "config": OmegaConf.to_container(cfg, resolve=True)}
-    paths = write_results(rows, out, name=name, title=f"{_task(cfg)} — {name}", meta=meta,
-                          score_text=CONTACT_SCORE_TEXT if _task(cfg) == "contact" else None)
+    key = score_key(cfg)
+    text = (CONTACT_SCORE_TEXT if key == "coverage" else None if key is None and _task(cfg) == "pusht"
+            else f"the per-episode maximum of {key or 'the reward'}")
+    paths = write_results(rows, out, name=name, title=f"{_task(cfg)} — {name}", meta=meta, score_text=text)
     try:
         paths["plot"] = plot_scores(rows, out / f"{name}_scores.png", title=f"{_task(cfg)} — {name}")
         if adaol_trials:

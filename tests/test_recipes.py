@@ -368,3 +368,25 @@ def test_make_trained_tokenizer_refuses_a_trainable_tokenizer_with_no_training_s
     cfg["tokenizer"] = {"kind": "pixel_patch", "patch": 8, "train": {"steps": 0}}
     assert B.make_trained_tokenizer(cfg, storage, progress=False).kind == "pixel_patch"
     assert not list(tmp_path.iterdir())  # nothing trained or saved
+
+
+def test_contact_scores_by_coverage_unless_told_otherwise(monkeypatch, tmp_path):
+    """A contact config without ``eval.score_key`` (a programmatic one) scores by the coverage, not by
+    the largest single-step reward (the coverage's increase) under a caption saying "coverage"; an
+    explicit null means the reward and the caption says so."""
+    import awp_rl.evaluation as evaluation
+    import awp_rl.results as results
+    from awp_rl import builders
+
+    seen = {}
+    monkeypatch.setattr(evaluation, "evaluate_suite", lambda *a, **k: seen.setdefault("score_key", k["score_key"]))
+    base = {"env": {"name": "contact"}, "eval": {"n_episodes": 2, "domains": ["original"]}}
+    builders.run_evaluation(base, {}, progress=False)
+    assert seen["score_key"] == "coverage"
+    texts = []
+    monkeypatch.setattr(results, "write_results", lambda *a, **k: texts.append(k["score_text"]) or {})
+    monkeypatch.setattr(results, "plot_scores", lambda *a, **k: None)
+    for score in ("absent", None):
+        cfg = {**base, "results_dir": str(tmp_path), "eval": {**base["eval"], **({} if score == "absent" else {"score_key": score})}}
+        builders.write_report(cfg, [])
+    assert texts == [results.CONTACT_SCORE_TEXT, "the per-episode maximum of the reward"]

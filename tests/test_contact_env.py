@@ -147,12 +147,12 @@ class TestShifts:
 
     def test_friction_changes_drag(self):
         drags = []
-        for friction in (0.5, 1.0):
+        for friction in (0.5, 1.0, 0.01, 0.03):  # also below the pad's own (MuJoCo takes the larger of the two)
             env = _make_env(shift=dict(friction=friction))
             td = _press_at(env, (0.0, -0.05), depth=0.005)
             td = _hold(env, td, [0.0, 0.05, NOMINAL_CONTACT_Z - 0.005], 10)
             drags.append(td["force"][1].abs().item())
-        assert drags[1] > 1.5 * drags[0]
+        assert drags[1] > 1.5 * drags[0] and drags[3] > 2.0 * drags[2]
 
     def test_set_shift_per_episode_and_back(self):
         env = _make_env(seed=4)

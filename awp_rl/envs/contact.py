@@ -84,6 +84,12 @@ class ContactShift:
         friction: board sliding friction coefficient, in (0, 2].
         mass_scale: eraser mass multiplier (nominal 0.2 kg), in (0, 10].
 
+    The scripted :class:`~awp_rl.envs.contact_expert.ContactExpert` covers part of that range
+    (measured, 5-20 seeds each): tilt -19° … +20° (at -20° its hover height is below the raised row
+    on some seeds and it tares its force while pressing) and mass_scale ≤ 7 (from 8 the tool sags
+    past its 15 mm approach tolerance and it never starts wiping); the recipe's shifts (tilt 10°,
+    friction 0.2, mass ×3) solve every seed.
+
     >>> ContactShift(tilt_deg=10.0).friction
     0.5
     """

@@ -67,7 +67,10 @@
         <body name="eraser" pos="0 0 -0.03">
           <inertial pos="0 0 0" mass="0.2" diaginertia="4e-5 4e-5 4e-5"/>
           <geom name="handle" type="box" pos="0 0 0.01" size="0.01 0.01 0.015" rgba="0.2 0.2 0.2 1" contype="0" conaffinity="0"/>
-          <geom name="pad" type="box" pos="0 0 0" size="0.016 0.016 0.01" rgba="0.95 0.8 0.2 1" mass="0"/>
+          <!-- sliding friction at its floor: MuJoCo takes the larger of two geoms' frictions, so the board's
+               (the friction shift) sets the contact's; the default 0.05 here made every shift below it 0.05 -->
+          <geom name="pad" type="box" pos="0 0 0" size="0.016 0.016 0.01" rgba="0.95 0.8 0.2 1" mass="0"
+                friction="0.0001 0.005 0.0001"/>
           <!-- volume around the pad's bottom face: the ground-truth pad normal force (not observed) -->
           <site name="pad_touch" type="box" pos="0 0 -0.01" size="0.018 0.018 0.004" rgba="0 0 0 0"/>
         </body>

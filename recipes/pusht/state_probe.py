@@ -7,7 +7,7 @@ the agent and block pose, so it tells apart what the data allows from what AWP l
 budget, and how the block angle should be coded::
 
     python recipes/pusht/state_probe.py outputs/pusht/main/demos --angle cos_sin   # 0.369 (2026-12-15)
-    python recipes/pusht/state_probe.py outputs/pusht/main/demos --angle radians   # 0.187
+    python recipes/pusht/state_probe.py outputs/pusht/main_radians/demos --angle radians   # 0.187 (demos of env.block_angle=radians)
 
 The demonstrations must hold the privileged state (``env.block_pose_in_state=true``): agent x, y,
 block x, y and the angle in radians (5 values; ``--angle radians`` needs these) or as cos, sin (6).

@@ -15,6 +15,10 @@ weights, std 0.02), so the fp32 copy (11 GB) never exists. Everything runs under
     fp32 adapters; the bf16 base frozen), the mode-II loss ``AWPLoss(p_action=0)`` on one
     (o, a, o') sample, backward, one AdamW step on the adapters (the paper does 2 per sample).
 
+Text: a random stand-in for the prompt's T5-XXL embedding, ``--text-tokens`` × 1024 (Cosmos pads
+every prompt to 512 tokens), read by the world model's cross-attention in every block (and, pooled,
+by the conditioning of every stream); ``--text-tokens 0`` runs without text (cross-attention idle).
+
 Frames: the paper's PushT setting (256², T_c 5, T_a 20, T_f 5, one view) by default. The
 tokenizer is a stand-in with the Wan2.1 VAE's latent shape (16 channels, 8x spatial, 4x causal
 temporal: frames 0, 4, 8, ... average-pooled and projected) so that the world model sees the
@@ -108,6 +112,9 @@ def worker(cfg: dict) -> dict:
     out["rss_built_mib"] = C.current_rss_mib()
     b = 1
     td = C.make_batch(policy, b, args.image_size)
+    text_dim = policy.net("world_model").cfg.text_dim
+    if args.text_tokens and text_dim:  # the prompt's T5 embedding: cross-attention in every world-model block
+        td["text_embedding"] = torch.randn(b, args.text_tokens, text_dim, generator=torch.Generator().manual_seed(1))
     out["tokens"] = C.token_counts(policy, args.image_size)
     bf16 = lambda: torch.autocast("cpu", dtype=torch.bfloat16)
 
@@ -147,6 +154,8 @@ def main(argv=None) -> None:
     parser.add_argument("--preset", default="paper", choices=["paper", "paper_sim"])
     parser.add_argument("--depth", type=int, default=None, help="blocks per stream (default: all 28)")
     parser.add_argument("--image-size", type=int, default=256)
+    parser.add_argument("--text-tokens", type=int, default=512,
+                        help="T5 prompt tokens the world model cross-attends to (Cosmos: 512; 0: no text)")
     parser.add_argument("--repeats", type=int, default=1)
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--clock", choices=["wall", "cpu"], default="wall")
@@ -191,7 +200,7 @@ def main(argv=None) -> None:
         rows += [[tag, f"{f['params']:.2f}", what, f[key], f[peak]] for key, what, peak in labels]
     headers = ["blocks/stream", "params B", "what", f"seconds ({args.clock})", "peak RSS GiB (process)"]
     print(C.table(headers, rows, title=f"{args.preset}, bf16, batch 1, {args.image_size}² frames, "
-                                       f"{args.threads} thread(s)"))
+                                       f"{args.text_tokens} text tokens, {args.threads} thread(s)"))
     r = results[depths[-1]]
     print(f"parameters at {depths[-1]} blocks: { {k: f'{v / 1e9:.3f} B' for k, v in r['params'].items()} }; bf16 "
           f"weights {(r['rss_built_mib'] - r['rss_start_mib']) / 1024:.2f} GiB resident after building; LoRA "

@@ -244,13 +244,15 @@ class Trainer:
             self._reseed_rank()
 
     def _reseed_rank(self) -> None:
-        """Ranks > 0: own streams of modes, flow times and noise (the global RNG, and the loss'
-        generator if it has one, were seeded alike in every process). The model is built by now,
-        so the replicas still start identical; rank 0 (and a single process) keeps its stream, and
-        :meth:`resume` restores every rank's saved state over this."""
+        """Ranks > 0: own streams of modes, flow times, noise and windows (the global RNG, the loss'
+        generator and the sampler's, if they have one, may have been seeded alike in every process —
+        the builders' make_sampler seeds per rank, a user's sampler need not). The model is built by
+        now, so the replicas still start identical; rank 0 (and a single process) keeps its stream,
+        and :meth:`resume` restores every rank's saved state over this."""
         rank = self.dist.rank
         torch.manual_seed(hash((torch.initial_seed(), rank)) % 2**63)
         _reseed_generator(self.loss_module, lambda gen: hash((gen.initial_seed(), rank)) % 2**63)
+        _reseed_generator(self.sampler, lambda gen: hash((gen.initial_seed(), rank, 1)) % 2**63)
 
     # -- the policy to evaluate ----------------------------------------------------------------
     @property
@@ -444,10 +446,11 @@ class Trainer:
         if len(rngs) == self.dist.world_size:
             self._set_rng_state(rngs[rank])
         else:  # resumed with another number of processes: fresh, distinct streams per rank
-            torch.manual_seed(hash((state["step"], rank)) % 2**31)
+            # mixed with this run's seeds: runs of other seeds resumed alike must not draw alike
+            torch.manual_seed(hash((torch.initial_seed(), state["step"], rank)) % 2**63)
             # the sampler (and a loss generator) too, or they would replay their construction seed's windows
-            _reseed_generator(self.sampler, lambda gen: hash((state["step"], rank, 1)) % 2**31)
-            _reseed_generator(self.loss_module, lambda gen: hash((state["step"], rank, 2)) % 2**31)
+            _reseed_generator(self.sampler, lambda gen: hash((gen.initial_seed(), state["step"], rank, 1)) % 2**63)
+            _reseed_generator(self.loss_module, lambda gen: hash((gen.initial_seed(), state["step"], rank, 2)) % 2**63)
         self.step = int(state["step"])
         _truncate_csv_logs(self.logger, self.step)
         return True

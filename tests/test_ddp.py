@@ -109,12 +109,29 @@ def _draws_worker(out: Path) -> None:
 
     info = init_distributed()
     torch.save(_record_draws(out, info), out / f"draws{info.rank}.pt")
+    torch.save(_first_window(out, info), out / f"window{info.rank}.pt")
     torch.distributed.destroy_process_group()
 
 
+def _first_window(out: Path, info=None) -> torch.Tensor:
+    """A Trainer built directly with one seeded sampler on every rank (not the builders' per-rank
+    seeds): the first window it samples after construction."""
+    from test_training import _cfg, _storage
+
+    from awp_rl import builders as B
+    from awp_rl.training import Trainer
+
+    cfg = _cfg(**{"train.steps": 2, "output_dir": str(out), "train.progress": "false"})
+    storage = _storage()
+    policy = B.make_policy(cfg, normalizers=B.make_normalizers(cfg, storage))
+    trainer = Trainer(policy, B.make_loss(cfg, policy), B.make_sampler(cfg, storage, rank=0),
+                      B.make_optimizer(cfg, policy.parameters()), steps=2, progress=False, dist_info=info)
+    return trainer.sampler.sample()["state"]
+
+
 def test_ranks_draw_their_own_modes_and_flow_times(tmp_path):
-    """Under DDP each rank draws its own modes, flow times (and noise) — the global RNG was seeded alike on
-    every rank — while rank 0 draws exactly what a single-process run draws."""
+    """Under DDP each rank draws its own modes, flow times (and noise) and windows — the global RNG (and a
+    user's sampler) were seeded alike on every rank — while rank 0 draws exactly what a single process draws."""
     env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(Path(__file__).parents[1]))
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", "--master_port=0",
            "--rdzv_backend=c10d", "--rdzv_endpoint=localhost:0", __file__, str(tmp_path), "draws"]
@@ -127,6 +144,9 @@ def test_ranks_draw_their_own_modes_and_flow_times(tmp_path):
     torch.set_num_threads(1)
     single = _record_draws(tmp_path / "single")
     assert len(single) == len(rank0) and all(torch.equal(a, b) for a, b in zip(single, rank0))
+    # the sampler too, when the user's Trainer gets the same seeded sampler on every rank
+    window0, window1 = torch.load(tmp_path / "window0.pt"), torch.load(tmp_path / "window1.pt")
+    assert not torch.equal(window0, window1) and torch.equal(window0, _first_window(tmp_path / "single"))
 
 
 def test_bare_cuda_device_takes_the_local_rank(monkeypatch):

@@ -339,6 +339,30 @@ def test_resume_with_another_world_size_reseeds_the_sampler_and_loss_generators(
     assert not torch.equal(second.loss_module.generator.get_state(), torch.Generator().manual_seed(5).get_state())
 
 
+def test_runs_of_other_seeds_resumed_with_another_world_size_draw_apart(tmp_path):
+    """The fresh streams of a resume with another world size mix in the run's seeds: two runs of other
+    ``seed`` resumed at the same step drew the same windows and noise from there on."""
+    from awp_rl.checkpoint import read_checkpoint, save_checkpoint
+
+    storage, draws = _storage(), {}
+    for seed in (0, 1):
+        cfg = _cfg(**{"seed": seed, "train.steps": 6})
+        torch.manual_seed(seed)
+        first = _trainer(cfg, storage, tmp_path / str(seed), steps=3)
+        first.sampler.generator.manual_seed(seed * 1000)
+        first.train()
+        payload = read_checkpoint(tmp_path / str(seed) / "ckpt" / "last.pt")
+        state = payload["extra"]["trainer"]
+        state["rng"], state["world_size"] = state["rng"] * 2, 2  # as if written by 2 processes
+        save_checkpoint(tmp_path / str(seed) / "ckpt" / "last.pt", first.eval_policy, extra=payload["extra"])
+        second = _trainer(cfg, storage, tmp_path / str(seed))
+        second.sampler.generator.manual_seed(seed * 1000)
+        torch.manual_seed(seed)
+        assert second.resume()
+        draws[seed] = (second.sampler.sample()["state"], torch.randn(4))
+    assert not torch.equal(draws[0][0], draws[1][0]) and not torch.equal(draws[0][1], draws[1][1])
+
+
 def test_tokenizer_cache_needs_the_same_training_settings_and_data(tmp_path):
     """A cached tokenizer is reused only with the same lr, batch size, seed, keys and data (step count and a
     CRC of a few frames); any other one retrains. Through make_trained_tokenizer: other frames of the same size."""

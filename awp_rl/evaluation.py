@@ -11,6 +11,7 @@ How episodes run::
                                     + InitTracker ("is_init" for chunk actors)
                                     + StepCounter(max_steps)
     num_envs == 1: that env;  num_envs > 1: SerialEnv / ParallelEnv of workers, seeds dealt round robin
+                              (a ParallelEnv inside a TransformedEnv, which keeps the actor's own entries)
     loop: actor(td) -> clamp to the action spec -> env.step_and_maybe_reset -> per-slot records
 
 * :func:`evaluate_policy` — an :class:`~awp_rl.modules.AdaWorldPolicy` (mode I through
@@ -265,7 +266,14 @@ def _make_env(env_factory: EnvFactory, seeds: list[int], max_steps: int, num_env
     num_envs = max(1, min(int(num_envs), len(seeds)))
     makers = [functools.partial(_worker, env_factory, seeds[i::num_envs], max_steps) for i in range(num_envs)]
     cls = ParallelEnv if parallel and num_envs > 1 else SerialEnv  # a batch dim even for one env
-    return cls(num_envs, makers, serial_for_single=True)
+    env = cls(num_envs, makers, serial_for_single=True)
+    if cls is ParallelEnv:
+        # ParallelEnv.step_and_maybe_reset hands back only the workers' spec'd entries: a chunk actor's
+        # cache (action_chunk, counter) was dropped and the next step saw a chunk-less td ("partial
+        # is_init signal"); a TransformedEnv's own step_mdp keeps the actor's entries (a SerialEnv
+        # keeps them itself and stays as it was)
+        env = TransformedEnv(env, Compose())
+    return env
 
 
 # ---------------------------------------------------------------------------------------------

@@ -373,3 +373,18 @@ def test_misspelt_keys_and_a_step_limit_beyond_the_envs_are_refused():
     ok = evaluate_policy(_TowardsCentre(), _state_env, [0], n_action_steps=None, max_steps=3, domain="original",
                          seed=3)  # metadata of its own, near no parameter but "seeds"
     assert ok.info["domain"] == "original" and ok.info["seed"] == 3 and ok.n_episodes == 1
+
+
+def test_parallel_envs_run_an_awp_policy_like_serial_envs():
+    """A ParallelEnv handed back only the workers' spec'd entries from step_and_maybe_reset: the chunk
+    actor lost its cached chunk and counter and crashed ("partial is_init signal") at the second step."""
+    torch.manual_seed(0)
+    policy = AdaWorldPolicy.from_preset("tiny", tokenizer=None, with_world_model=False, action_dim=2, state_dim=2,
+                                        num_steps=2)
+    runs = {}
+    for parallel in (False, True):  # 3 seeds on 2 envs: the first env resets mid-run (its chunk restarts)
+        result = evaluate_policy(policy, _state_env, [3, 1, 4], n_action_steps=3, max_steps=5, num_envs=2,
+                                 parallel=parallel)
+        runs[parallel] = [(e.seed, e.steps, e.max_reward, e.total_reward) for e in result.episodes]
+    assert [r[:2] for r in runs[False]] == [(1, 5), (3, 5), (4, 5)]
+    assert runs[True] == runs[False]

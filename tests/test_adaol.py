@@ -224,8 +224,9 @@ class TestOnlineBuffer:
         torch.testing.assert_close(windows[1]["action"][0], roll["action"][6:14], rtol=0, atol=0)
 
     def test_rejects_batched_input(self):
+        # [B, N] (B envs) is taken, env by env (test_batched_envs_are_kept_env_by_env); more dims are not
         with pytest.raises(ValueError, match="batch_size"):
-            self._buffer().extend(torch.stack([square_rollout(steps=4)] * 2))
+            self._buffer().extend(torch.stack([torch.stack([square_rollout(steps=4)] * 2)] * 2))
         with pytest.raises(ValueError, match="capacity"):
             self._buffer(capacity=8)
 
@@ -635,3 +636,137 @@ def test_a_refused_batch_leaves_the_online_buffer_as_it_was():
     centres = [int(w["state"][0, -1, 0]) for w in buf.extend(batch(8, 2))]
     centres += [int(w["state"][0, -1, 0]) for w in buf.extend(batch(10, 10))]
     assert centres == [8, 12, 16]
+
+
+def test_add_init_tracker_adds_a_tracker_for_another_init_key():
+    """An InitTracker writing "is_init" does not serve an actor reading another init key: a second
+    tracker is appended (the env used to be returned unchanged, and the actor found no init key)."""
+    env = make_square_env("A", max_steps=10)  # its own InitTracker writes "is_init"
+    assert add_init_tracker(env) is env
+    trackers = lambda: [t for t in env.transform if isinstance(t, InitTracker)]  # noqa: E731
+    assert len(trackers()) == 1
+    assert add_init_tracker(env, init_key="episode_start") is env
+    assert [t.init_key for t in trackers()] == ["is_init", "episode_start"]
+    assert add_init_tracker(env, init_key="episode_start") is env and len(trackers()) == 2  # once per key
+    td = env.rollout(3, make_chunk_actor(_square_policy(), 2, init_key="episode_start"))
+    assert td["episode_start"][:, 0].tolist() == [True, False, False]
+    assert td["counter"][:, 0].tolist() == [1, 2, 1]
+
+
+def test_chunk_actor_runs_a_multi_dim_batch_flattened():
+    """A [B1, B2] batch (a SerialEnv of SerialEnvs) is planned as [B1·B2] and written back in its shape
+    (torchrl's wrapper failed on it: a [6, T_a, A] chunk set into a [2, 3] tensordict)."""
+    policy = _make_policy()
+    g = torch.Generator().manual_seed(3)
+    td = TensorDict({"pixels": torch.randint(0, 256, (2, 3, 2, 3, 32, 32), dtype=torch.uint8, generator=g),
+                     "state": torch.randn(2, 3, 2, 2, generator=g), "is_init": torch.ones(2, 3, 1, dtype=torch.bool)},
+                    batch_size=[2, 3])
+    actor = make_chunk_actor(policy, 2, generator=torch.Generator().manual_seed(0))
+    flat_actor = make_chunk_actor(policy, 2, generator=torch.Generator().manual_seed(0))
+    out, ref = actor(td.clone()), flat_actor(td.reshape(-1).clone())
+    assert out.batch_size == (2, 3)
+    assert out["action"].shape == (2, 3, 2) and out["action_chunk"].shape == (2, 3, 8, 2)
+    assert out["counter"].shape == (2, 3, 1)
+    for key in ("action", "action_chunk", "counter"):
+        assert torch.equal(out[key].reshape(ref[key].shape), ref[key])
+    # next step: one env resets and replans alone, the others execute their cached chunk's second action
+    out["is_init"].zero_()
+    out["is_init"][0, 1] = True
+    ref["is_init"].zero_()
+    ref["is_init"][1] = True
+    out, ref = actor(out), flat_actor(ref)
+    assert out["counter"][..., 0].tolist() == [[2, 1, 2], [2, 2, 2]]
+    for key in ("action", "action_chunk", "counter"):
+        assert torch.equal(out[key].reshape(ref[key].shape), ref[key])
+    assert actor.actor.calls == flat_actor.actor.calls == 2  # one batched plan per step
+
+
+@pytest.mark.parametrize("background", [False, True])
+def test_observe_inside_no_grad_adapts_like_outside_and_inference_mode_is_refused(background):
+    """An env loop under torch.no_grad(): observe() crashed in loss.backward() after having taken part of
+    the transition's update budget. It now adapts exactly as outside no_grad; inference_mode raises first."""
+    roll = square_rollout("B", seed=200, steps=24)
+    runs = []
+    for ctx in (torch.enable_grad, torch.no_grad):
+        hook = _hook(_square_policy(), background=background)
+        with ctx():
+            hook.observe(roll)
+            stats = hook.end_episode()
+        hook.close()
+        runs.append((stats, [p.detach().clone() for p in hook.params]))
+    (ref, ref_params), (got, got_params) = runs
+    assert got["updates"] == ref["updates"] == 2 * ref["samples"] > 0
+    assert got == ref and all(torch.equal(a, b) for a, b in zip(ref_params, got_params))
+    hook = _hook(_square_policy(), background=background)
+    before = [p.detach().clone() for p in hook.params]
+    with torch.inference_mode():
+        with pytest.raises(RuntimeError, match="inference_mode"):
+            hook.observe(roll)
+        with pytest.raises(RuntimeError, match="inference_mode"):
+            hook.end_episode()
+    assert len(hook.buffer) == 0 and hook.counters == {name: 0 for name in COUNTERS} and not hook.history
+    assert all(torch.equal(a, b) for a, b in zip(before, hook.params))
+    stats = hook.end_episode()  # nothing was stored: nothing to adapt on
+    assert stats["samples"] == 0
+    hook.observe(roll)
+    assert hook.end_episode() == ref  # the refusals left no trace
+    hook.close()
+
+
+def test_batched_envs_are_kept_env_by_env():
+    """A collector over SerialEnv(2) gives [2, T] batches, from the second on mid-episode. The buffer
+    refused them and advised to flatten or split them per env into it, which spliced env 1's steps onto
+    env 0's episode; now each env keeps its own steps and episodes: the windows are those of one buffer
+    per env, and none mixes the envs."""
+    from functools import partial
+
+    from torchrl.collectors import Collector
+    from torchrl.envs import SerialEnv
+
+    from awp_rl.evaluation import RandomActor
+
+    env = SerialEnv(2, [partial(make_square_env, "A", seed=s, max_steps=10) for s in (0, 1)])
+    collector = Collector(env, RandomActor(env.action_spec[0], seed=0), frames_per_batch=12, total_frames=36,
+                          auto_register_policy_transforms=False)
+    kw = dict(history=2, horizon=4, views=("pixels",), state_key="state", sample_every=2)
+    buf, per_env = OnlineTransitionBuffer(**kw), [OnlineTransitionBuffer(**kw) for _ in range(2)]
+    windows, expected, executed = [], [], [[], []]
+    for batch in collector:
+        assert batch.batch_size == (2, 6)
+        windows += buf.extend(batch)
+        for i in range(2):
+            executed[i].append(batch[i]["action"])
+            expected += per_env[i].extend(batch[i])
+    collector.shutdown()
+    windows += buf.end_episode()  # each env's second episode (8 of its 18 steps) is still open
+    expected += per_env[0].end_episode() + per_env[1].end_episode()
+    assert len(windows) == len(expected) == 2 * (5 + 4)  # per env: centres 0, 2, .., 8 of each episode
+    assert all((a == b).all() for a, b in zip(windows, expected))
+    executed = [torch.cat(a) for a in executed]
+    for w in windows:
+        owners = {i for a in w["action"][0] for i in range(2) if (executed[i] == a).all(-1).any()}
+        assert len(owners) == 1, owners
+    assert (buf.steps, len(buf), buf.pending, buf.dropped, len(buf.envs)) == (36, 36, 0, 0, 2)
+    assert [e.episode for e in buf.envs] == [1, 1]
+    with pytest.raises(ValueError, match="one buffer per env"):  # a [T] batch says not whose steps they are
+        buf.extend(batch[0])
+    with pytest.raises(ValueError, match="its own buffer"):  # nor does a one-env buffer take B envs
+        per_env[0].extend(batch)
+    with pytest.raises(ValueError, match="time-major"):  # [T, B] (named by the collector) is not [B, T]
+        OnlineTransitionBuffer(**kw).extend(batch.transpose(0, 1))
+    buf.clear()
+    assert buf.envs is None and len(buf) == 0 and buf.steps == 0
+
+
+def test_hook_observes_a_batch_of_envs_like_each_env_in_turn():
+    """hook.observe([B, T] chunk): the envs' transitions are measured and adapted on env by env, exactly
+    as observing each env's steps in turn."""
+    rolls = [square_rollout("B", seed=s, steps=24) for s in (200, 201)]
+    batched, in_turn = _hook(_square_policy()), _hook(_square_policy())
+    stats = batched.observe(torch.stack(rolls))
+    for roll in rolls:
+        ref = in_turn.observe(roll)
+    assert stats["samples"] == ref["samples"] == 6 and stats["updates"] == ref["updates"] == 12
+    assert {k: stats[k] for k in COUNTERS} == {k: ref[k] for k in COUNTERS}
+    assert batched.history == in_turn.history
+    assert all(torch.equal(a, b) for a, b in zip(batched.params, in_turn.params))

@@ -291,6 +291,7 @@ class AdaOLHook(TrainerHookBase):
         Also in background mode this returns with every transition of the episode measured and
         adapted on (the per-trial records are complete) and the acting policy up to date.
         """
+        _refuse_inference_mode("AdaOLHook.end_episode")
         self.wait()
         self._sync_mode()
         self._enqueue(self.buffer.end_episode())
@@ -358,7 +359,15 @@ class AdaOLHook(TrainerHookBase):
         return value > med + self.outlier_k * spread
 
     def update(self, window: TensorDictBase) -> TensorDictBase:
-        """One safe gradient step on the LoRA parameters with the mode-II loss of ``window``."""
+        """One safe gradient step on the LoRA parameters with the mode-II loss of ``window``.
+
+        The loss and its backward run with gradients enabled, also when called inside the caller's
+        ``torch.no_grad()`` (an env loop's); inference mode is refused (see :meth:`observe`)."""
+        _refuse_inference_mode("AdaOLHook.update")
+        with torch.enable_grad():  # a no_grad() env loop around observe() used to crash in backward()
+            return self._update(window)
+
+    def _update(self, window: TensorDictBase) -> TensorDictBase:
         losses = self.loss(window)
         loss = losses["loss_world_model"] + losses["loss_force"]
         value = float(loss.detach())
@@ -425,10 +434,19 @@ class AdaOLHook(TrainerHookBase):
     def observe(self, batch: TensorDictBase) -> dict[str, Any]:
         """Ingest ``batch`` and adapt on every transition it completed (no Trainer needed); returns :meth:`log_batch`.
 
+        ``batch``: ``[N]`` steps of one env, or ``[B, N]`` of B envs (a batched env's chunk), whose
+        transitions are kept apart env by env and adapted on in env order (see
+        :meth:`OnlineTransitionBuffer.extend`).
+
         In background mode: wait for the previous batch's work, give its adapters to the acting
         policy, then start this batch's work in the worker thread and return the statistics of the
         work finished so far.
+
+        It may be called inside ``torch.no_grad()`` (the updates enable gradients themselves), not
+        inside ``torch.inference_mode()``: its tensors cannot be adapted on, so that raises before
+        anything is stored.
         """
+        _refuse_inference_mode("AdaOLHook.observe")
         if not self.background:
             self.ingest(batch)
             self._drain()
@@ -501,6 +519,14 @@ class AdaOLHook(TrainerHookBase):
         self.frozen = bool(state_dict["frozen"])
         self.generator.set_state(state_dict["generator"])
         self._publish()
+
+
+def _refuse_inference_mode(where: str) -> None:
+    """Online updates need autograd: refuse ``torch.inference_mode()`` before any state changes."""
+    if torch.is_inference_mode_enabled():
+        raise RuntimeError(f"{where}: called inside torch.inference_mode(), where the online updates cannot compute "
+                           "gradients (and the collected steps become inference tensors); call it outside "
+                           "inference_mode (torch.no_grad() is fine: the updates enable gradients themselves)")
 
 
 def _same_shape(what: str, imagined: torch.Tensor, real: torch.Tensor) -> torch.Tensor:

@@ -15,6 +15,10 @@ A step ``t`` becomes a *sample point* when the actor planned there (the chunk ac
 ``counter == 1``; or every ``sample_every`` steps of an episode); its window is *ready* once the
 ``T_a`` steps after it were collected, or when its episode ended (then padded by repetition and
 marked by ``action_is_pad``). Episodes are told apart by ``is_init`` and by ``("next", "done")``.
+
+A collector over a batched env gives ``[B, N]`` batches (B envs side by side): the buffer then keeps
+each env's steps and episodes apart (one per-env buffer for each env index, made at its first
+batch), so a window never splices two envs' steps.
 """
 from __future__ import annotations
 
@@ -46,7 +50,7 @@ class OnlineTransitionBuffer:
         future_frames, frame_stride: ``T_f`` and ``k`` of the imagined frames.
         views: camera keys; state_key / force_key / action_key / text_key: the other keys
             (``None`` = not used). ``("next", view)`` / ``("next", force_key)`` are read from the batch.
-        capacity: steps kept (a circular buffer; >= 4·T_a).
+        capacity: steps kept (a circular buffer; >= 4·T_a), per env for ``[B, N]`` batches.
         sample_every: make a sample point every this many steps of an episode; ``None``: where the
             chunk actor replanned (``counter_key == 1``), or every ``T_a`` steps if there is no counter.
         counter_key, init_key, done_key: keys written by the chunk actor / InitTracker / the env.
@@ -60,6 +64,9 @@ class OnlineTransitionBuffer:
         ...                     ("next", "done"): torch.zeros(6, 1, dtype=torch.bool)}, batch_size=[6])
         >>> [w["state"].shape for w in buf.extend(steps)]  # centres 0 and 2 are complete (need T_a = 4 steps)
         [torch.Size([1, 2, 2]), torch.Size([1, 2, 2])]
+        >>> batched = OnlineTransitionBuffer(history=2, horizon=4, state_key="state", views=(), sample_every=2)
+        >>> len(batched.extend(torch.stack([steps, steps]))), len(batched.envs)  # [B=2, N=6]: env by env
+        (4, 2)
     """
 
     def __init__(self, *, history: int, horizon: int, future_frames: int = 0, frame_stride: int = 1,
@@ -71,6 +78,11 @@ class OnlineTransitionBuffer:
             raise ValueError(f"OnlineTransitionBuffer: capacity must be >= 4·T_a = {4 * horizon}, got {capacity}")
         if sample_every is not None and int(sample_every) < 1:
             raise ValueError(f"OnlineTransitionBuffer: sample_every must be >= 1 or None, got {sample_every!r}")
+        # the settings of the per-env buffers of [B, N] batches
+        self._config = dict(history=history, horizon=horizon, future_frames=future_frames, frame_stride=frame_stride,
+                            views=views, state_key=state_key, force_key=force_key, action_key=action_key,
+                            text_key=text_key, force_history=force_history, capacity=capacity,
+                            sample_every=sample_every, counter_key=counter_key, init_key=init_key, done_key=done_key)
         self.history, self.horizon = int(history), int(horizon)
         self.window_history = max(self.history, int(force_history or 0))
         self.future_frames, self.frame_stride = int(future_frames), int(frame_stride)
@@ -113,8 +125,38 @@ class OnlineTransitionBuffer:
         self._pending: deque[_Pending] = deque()
         self._ended: set[int] = set()  # episodes that ended since the last _ready()
         self.dropped = 0  # sample points lost to the circular buffer before they were ready
+        self._envs: list[OnlineTransitionBuffer] | None = None  # [B, N] batches: one buffer per env index
+
+    @property
+    def envs(self) -> tuple["OnlineTransitionBuffer", ...] | None:
+        """The per-env buffers once ``[B, N]`` batches came (their own ``steps``, ``episode`` ...); ``None`` before."""
+        return None if self._envs is None else tuple(self._envs)
+
+    @property
+    def steps(self) -> int:
+        """Steps written so far (the global step index of the next one; summed over envs for ``[B, N]`` batches)."""
+        if self._envs is not None:
+            return sum(env.steps for env in self._envs)
+        return self._steps
+
+    @steps.setter
+    def steps(self, value: int) -> None:
+        self._steps = value
+
+    @property
+    def dropped(self) -> int:
+        """Sample points lost to the circular buffer before they were ready (summed over envs)."""
+        if self._envs is not None:
+            return sum(env.dropped for env in self._envs)
+        return self._dropped
+
+    @dropped.setter
+    def dropped(self, value: int) -> None:
+        self._dropped = value
 
     def __len__(self) -> int:
+        if self._envs is not None:
+            return sum(len(env) for env in self._envs)
         return len(self.buffer)
 
     # -- writing -------------------------------------------------------------------------------
@@ -129,10 +171,24 @@ class OnlineTransitionBuffer:
                          f"[N, {'3, H, W' if frame_dims == 3 else 'F'}] or with a history dim [N, T, ...]")
 
     def extend(self, batch: TensorDictBase) -> list[TensorDictBase]:
-        """Add collected steps (``[N]``, in time order, one env); return the windows that became ready."""
+        """Add collected steps; return the windows that became ready.
+
+        ``batch``: ``[N]``, the steps of one env in time order; or ``[B, N]``, B envs side by side with
+        time last (what a collector over a batched env gives; a ``torch.stack`` of per-step ``[B]``
+        tensordicts is ``[N, B]``: transpose it), row ``i`` always the same env: each env index keeps
+        its own steps and episodes (a window never mixes envs) and the windows come env by env. A
+        buffer takes one of the two layouts: its first batch decides.
+        """
+        if batch.batch_dims == 2:
+            return self._extend_envs(batch)
         if batch.batch_dims != 1:
-            raise ValueError(f"OnlineTransitionBuffer.extend: expected steps of one env with batch_size [N], got "
-                             f"{tuple(batch.batch_size)} (flatten or split batched envs per env first)")
+            raise ValueError(f"OnlineTransitionBuffer.extend: expected the steps of one env [N] or of B envs [B, N], "
+                             f"got batch_size {tuple(batch.batch_size)} (do not flatten batched envs: that splices "
+                             f"their steps into one episode)")
+        if self._envs is not None:
+            raise ValueError(f"OnlineTransitionBuffer.extend: this buffer holds the steps of {len(self._envs)} envs "
+                             f"([B, N] batches) and a [N] batch says not whose they are: pass it as [1, N] (env 0), "
+                             f"or use one buffer per env")
         if ("collector", "mask") in batch.keys(True):
             batch = batch[batch.get(("collector", "mask"))]
         n = batch.shape[0]
@@ -185,9 +241,32 @@ class OnlineTransitionBuffer:
         self._pending.extend(_Pending(g, e, int(positions[g - first])) for g, e in points)
         return self._ready()
 
+    def _extend_envs(self, batch: TensorDictBase) -> list[TensorDictBase]:
+        try:
+            names = list(batch.names)
+        except Exception:  # a tensordict type without dim names
+            names = [None, None]
+        if names[0] == "time":  # collectors and rollouts name the time dim: env-major is [B, "time"]
+            raise ValueError(f"OnlineTransitionBuffer.extend: a batch {tuple(batch.batch_size)} with dims {names} is "
+                             "time-major; pass the envs first, [B, N] (batch.transpose(0, 1))")
+        if self._envs is None and self.steps:
+            raise ValueError("OnlineTransitionBuffer.extend: this buffer holds the steps of one env ([N] batches); "
+                             f"a batch {tuple(batch.batch_size)} of several envs needs its own buffer")
+        envs = self._envs if self._envs is not None else []
+        while len(envs) < batch.shape[0]:
+            envs.append(OnlineTransitionBuffer(**self._config))
+        windows = []
+        for i in range(batch.shape[0]):
+            windows += envs[i].extend(batch[i])
+        self._envs = envs  # only now: a refused first batch leaves the buffer undecided (and holding nothing)
+        return windows
+
     def end_episode(self) -> list[TensorDictBase]:
         """Declare the episode being written finished (e.g. a trial stopped at its step limit without
-        ``done``): its waiting sample points become (padded) windows, returned here."""
+        ``done``): its waiting sample points become (padded) windows, returned here. With ``[B, N]``
+        batches: every env's episode."""
+        if self._envs is not None:
+            return [window for env in self._envs for window in env.end_episode()]
         if not self._episode_done:
             self._episode_done = True
             self._ended.add(self.episode)
@@ -232,8 +311,12 @@ class OnlineTransitionBuffer:
 
     @property
     def pending(self) -> int:
-        """Sample points waiting for their future to be collected."""
+        """Sample points waiting for their future to be collected (summed over envs)."""
+        if self._envs is not None:
+            return sum(env.pending for env in self._envs)
         return len(self._pending)
 
     def state_dict(self) -> dict:
+        if self._envs is not None:
+            return {"steps": self.steps, "dropped": self.dropped, "envs": [env.state_dict() for env in self._envs]}
         return {"steps": self.steps, "episode": self.episode, "dropped": self.dropped}

@@ -367,3 +367,68 @@ def test_initial_noise_is_drawn_on_the_generators_device(monkeypatch):
     assert devices == [(torch.device("cpu"), torch.device("cpu"))] and out["a"][0].device.type == "meta"
     sampler.noise_targets({"a": (x, mask)})
     assert devices[-1] == (torch.device("meta"), None)
+
+
+@pytest.mark.parametrize("known_attends_known", [False, True], ids=["uncached", "cached"])
+def test_empty_batch_gives_empty_outputs(known_attends_known):
+    """``td[need_replan]`` with no env to replan is a batch [0]: act/imagine return empty outputs (the
+    batch size was read as max(1, 0) = 1 and reshaping the empty inputs failed); unbatched stays 1."""
+    policy = _make_policy(num_steps=2)
+    policy.known_attends_known = known_attends_known
+    td = _make_td(b=3)
+    td["action_is_pad"] = torch.zeros(3, 8, dtype=torch.bool)
+    empty = td[torch.zeros(3, dtype=torch.bool)]
+    assert empty.batch_size == (0,)
+    assert policy.act(empty.exclude("action"))["action"].shape == (0, 8, 2)
+    out = policy.imagine(empty.clone(), decode=True)
+    assert out["next", "latents_imagined"].shape == (0, 1, 2, 192, 4, 4)
+    assert out["next", "pixels_imagined"].shape == (0, 2, 3, 32, 32)
+    assert out["next", "force_imagined"].shape == (0, 8, 6)
+    assert policy.prepare(empty).batch == 0 and policy.prepare(td[0]).batch == 1
+    g, ref = _gen(), _gen()
+    policy.act(empty.exclude("action"), generator=g)  # draws no noise: the next plan is unchanged
+    assert torch.equal(policy.act(td.clone(), generator=g)["action"], policy.act(td.clone(), generator=ref)["action"])
+
+
+@pytest.mark.filterwarnings("ignore:`torch.jit.script_method` is deprecated:DeprecationWarning")  # Inductor freezing
+def test_compiled_policy_pickles_and_acts_the_same_after_loading():
+    """compile_sampling()/compile_blocks() left torch.compile'd functions on the policy, which neither
+    pickle nor torch.save could write; now their settings travel and the loaded policy compiles anew.
+    (The "eager" backend traces with dynamo but builds no kernels: the test stays fast.)"""
+    import io
+    import pickle
+
+    from awp_rl.modules.fusion import run_blocks
+
+    policy = _make_policy(force=False, num_steps=2)
+    policy.known_attends_known = True
+    policy.compile_sampling(backend="eager").compile_blocks(backend="eager")
+    td = _make_td().exclude("action")
+
+    def chunks(p):  # cached sampling (the compile_sampling passes), then the uncached pass (compile_blocks)
+        out = [p.act(td.clone(), generator=_gen())["action"]]
+        p.known_attends_known = False
+        out.append(p.act(td.clone(), generator=_gen())["action"])
+        p.known_attends_known = True
+        return out
+
+    expected = chunks(policy)
+    buffer = io.BytesIO()
+    torch.save(policy, buffer)
+    buffer.seek(0)
+    for restored in (pickle.loads(pickle.dumps(policy)), torch.load(buffer, weights_only=False)):
+        for name in ("_known_blocks", "_step_blocks", "_full_blocks"):
+            blocks = getattr(restored, name)
+            assert blocks is not run_blocks and blocks.kwargs == {"dynamic": False, "backend": "eager"}
+        assert all(torch.equal(a, b) for a, b in zip(chunks(restored), expected))
+        restored.compile_sampling(False).compile_blocks(False)
+        assert all(torch.equal(a, b) for a, b in zip(chunks(restored), expected))  # eager: the same chunks
+    fast = policy.for_inference(dtype=None)  # frozen-weight Inductor settings; nothing compiles until it acts
+    restored = pickle.loads(pickle.dumps(fast))
+    assert restored._full_blocks.kwargs == fast._full_blocks.kwargs
+    assert restored._full_blocks.kwargs["options"]["freezing"]
+    restored._check_frozen()  # new tensors, new version counters: not "weights changed after compiling"
+    with torch.no_grad():
+        next(restored.parameters()).add_(1.0)
+    with pytest.raises(RuntimeError, match="for_inference"):
+        restored._check_frozen()

@@ -61,7 +61,7 @@ class ChunkPlanner(TensorDictModuleBase):
         self.generator = generator
         self.in_keys = list(policy.in_keys)
         self.out_keys = [chunk_key]
-        self.calls = 0  # plans made (one per replanning step and env)
+        self.calls = 0  # batched policy.act calls: one per step at which any env replanned (not per env)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         work = tensordict.select(*self.policy.in_keys, self.policy.keys.text, strict=False)
@@ -72,21 +72,28 @@ class ChunkPlanner(TensorDictModuleBase):
 
 
 class ChunkActor(MultiStepActorWrapper):
-    """:class:`~torchrl.modules.MultiStepActorWrapper` that also takes unbatched env tensordicts.
+    """:class:`~torchrl.modules.MultiStepActorWrapper` that also takes unbatched and multi-dim env tensordicts.
 
-    TorchRL's wrapper indexes the chunk's time dim at ``tensordict.ndim``; an unbatched env
-    (batch size ``[]``) is run here as a batch of one and the outputs are squeezed back.
+    TorchRL's wrapper indexes the chunk's time dim at ``tensordict.ndim`` and the planner reads a
+    batch ``[B]``: an unbatched env (batch size ``[]``) is run here as a batch of one and the
+    outputs are squeezed back; a multi-dim batch ``[B1, B2, ...]`` (e.g. a ``SerialEnv`` of
+    ``SerialEnv``) is run flattened to ``[B1·B2·...]`` and the outputs (action, chunk, counter)
+    are reshaped back to it.
     """
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        if tensordict.batch_dims > 0:
+        if tensordict.batch_dims == 1:
             return super().forward(tensordict)
-        batched = tensordict.unsqueeze(0).clone(False)  # new container, shared tensors
+        shape = tensordict.batch_size
+        if tensordict.batch_dims == 0:
+            batched = tensordict.unsqueeze(0).clone(False)  # new container, shared tensors
+        else:
+            batched = tensordict.reshape(-1)  # new container (views where the layout allows)
         super().forward(batched)
         for key in self.out_keys:
             value = batched.get(key, None)
             if value is not None:
-                tensordict.set(key, value.squeeze(0))
+                tensordict.set(key, value.squeeze(0) if not shape else value.reshape(*shape, *value.shape[1:]))
         return tensordict
 
 
@@ -102,6 +109,14 @@ def make_chunk_actor(policy: AdaWorldPolicy, n_action_steps: int, *, num_steps: 
         chunk_key: key of the cached chunk ``[*B, T_a, A]``.
         init_key: reset marker written by :class:`~torchrl.envs.InitTracker` (see :func:`add_init_tracker`).
         generator: optional RNG of the sampler (reproducible rollouts).
+
+    The actor keeps its state (``chunk_key``, ``"counter"``) in the env's tensordict, entries that
+    are not in the env's specs: with a :class:`~torchrl.envs.ParallelEnv`, put the InitTracker
+    *outside* it (``add_init_tracker(ParallelEnv(...))``, a :class:`~torchrl.envs.TransformedEnv`
+    whose step keeps them). A bare ``ParallelEnv`` of envs with their own InitTracker hands back
+    only the spec'd entries from ``step_and_maybe_reset`` (collectors, ``env.rollout(...,
+    break_when_any_done=False)``): the cache is lost and the next step raises "Cannot initialize
+    the wrapper with partial is_init signal".
 
     Example:
         >>> import torch
@@ -123,7 +138,13 @@ def make_chunk_actor(policy: AdaWorldPolicy, n_action_steps: int, *, num_steps: 
 
 
 def add_init_tracker(env: EnvBase, init_key: NestedKey = INIT_KEY) -> TransformedEnv:
-    """Append an :class:`~torchrl.envs.InitTracker` (the chunk actor's reset signal) unless ``env`` has one.
+    """Append an :class:`~torchrl.envs.InitTracker` (the chunk actor's reset signal) unless ``env`` has one
+    writing ``init_key`` (one with another key does not count: a second tracker is appended).
+
+    With a :class:`~torchrl.envs.ParallelEnv`, apply it to the ``ParallelEnv`` (the tracker outside
+    the workers), not inside each worker: the resulting :class:`~torchrl.envs.TransformedEnv` keeps
+    the chunk actor's own entries (cached chunk, counter) from step to step, which a bare
+    ``ParallelEnv`` drops (see :func:`make_chunk_actor`).
 
     >>> from awp_rl.envs import make_pusht_env
     >>> "is_init" in add_init_tracker(make_pusht_env(obs_keys=("state",))).reset().keys()
@@ -131,7 +152,7 @@ def add_init_tracker(env: EnvBase, init_key: NestedKey = INIT_KEY) -> Transforme
     """
     transform = env.transform if isinstance(env, TransformedEnv) else None
     transforms = list(transform) if isinstance(transform, Compose) else [transform] if transform is not None else []
-    if any(isinstance(t, InitTracker) for t in transforms):
+    if any(isinstance(t, InitTracker) and t.init_key == init_key for t in transforms):
         return env
     if isinstance(env, TransformedEnv):
         env.append_transform(InitTracker(init_key=init_key))

@@ -349,7 +349,7 @@ class AdaWorldPolicy(TensorDictModuleBase):
     def encode(self, td: TensorDictBase, future: bool = False, batch: int | None = None,
                keys: AWPKeys | None = None) -> torch.Tensor:
         """Latents of the history frames (or of the future frames under ``("next", view)``): [B, V, T, C, h, w]."""
-        batch = batch if batch is not None else max(1, td.batch_size.numel())
+        batch = batch if batch is not None else _batch_size(td)
         h = self.horizons
         lat, shapes = [], {}
         for view in (keys or self.keys).views:
@@ -386,7 +386,7 @@ class AdaWorldPolicy(TensorDictModuleBase):
         """Read history (and, if asked, the action chunk and the future) from ``td`` in model space."""
         if td.batch_dims > 1:
             raise ValueError(f"AdaWorldPolicy: expected a tensordict with at most one batch dim, got batch_size {tuple(td.batch_size)}")
-        b = max(1, td.batch_size.numel())
+        b = _batch_size(td)
         h, k = self.horizons, keys or self.keys
         p = Prepared(batch=b)
         dev = self._device()
@@ -411,6 +411,8 @@ class AdaWorldPolicy(TensorDictModuleBase):
             adim = self.net("action").cfg.in_channels if self.has("action") else None
             p.action = self._norm("action", self._seq(td, k.action, h.horizon, adim, "action chunk", b)).to(dev)
             pad = td.get(k.action_is_pad, None)
+            if pad is not None and b == 0:  # an empty batch: no flags to read
+                pad = None
             if pad is not None:
                 if pad.numel() % max(b, 1) or pad.numel() // max(b, 1) < h.horizon:
                     raise _shape_error(k.action_is_pad, pad.shape, f"[B, T_a] with B = {b}, T_a >= {h.horizon} (padding flags)")
@@ -532,6 +534,9 @@ class AdaWorldPolicy(TensorDictModuleBase):
         every Euler step (they depend neither on the targets nor on t); the result equals the
         uncached masked model."""
         steps = self.num_steps if num_steps is None else num_steps
+        if next(iter(flow.values()))[0].shape[0] == 0:  # an empty batch (e.g. no env replans): no model call
+            zero = lambda f, t: {n: torch.zeros_like(x) for n, (x, _) in f.items()}  # noqa: E731
+            return euler_sample(zero, flow, steps, generator)
         if self.known_attends_known and _uniform_masks(flow):
             return euler_sample(self._cached_velocity(flow, state, text), flow, steps, generator)
         return euler_sample(lambda f, t: self.velocity(f, t, state, text), flow, steps, generator)
@@ -551,8 +556,8 @@ class AdaWorldPolicy(TensorDictModuleBase):
             self._known_blocks = self._step_blocks = run_blocks
             return self
         kwargs = {"dynamic": False, **compile_kwargs}
-        self._known_blocks = torch.compile(run_blocks, **kwargs)
-        self._step_blocks = torch.compile(run_blocks, **kwargs)
+        self._known_blocks = _CompiledBlocks(kwargs)
+        self._step_blocks = _CompiledBlocks(kwargs)
         return self
 
     def compile_blocks(self, enable: bool = True, **compile_kwargs) -> "AdaWorldPolicy":
@@ -567,11 +572,15 @@ class AdaWorldPolicy(TensorDictModuleBase):
         train with ``AWPLoss(mode_split="exact")``, whose mode-I/II halves keep one or two sizes.
         Parameter names, ``state_dict`` and checkpoints are unchanged; a deep copy shares the
         compiled function (and compiles its own graphs on first use). Needs a C++ compiler on CPU.
+
+        A compiled policy pickles (``torch.save``, multiprocess collectors) without its compiled
+        graphs: the compile settings travel, and the loaded policy compiles again on first use
+        (this holds for :meth:`compile_sampling` and :meth:`for_inference` copies too).
         """
         if not enable:
             self._full_blocks = run_blocks
             return self
-        self._full_blocks = torch.compile(run_blocks, **{"dynamic": False, **compile_kwargs})
+        self._full_blocks = _CompiledBlocks({"dynamic": False, **compile_kwargs})
         return self
 
     def for_inference(self, dtype: torch.dtype | None = torch.bfloat16, compile: bool = True,
@@ -610,6 +619,13 @@ class AdaWorldPolicy(TensorDictModuleBase):
 
     def _weight_versions(self) -> int:
         return sum(t._version for t in (*self.parameters(), *self.buffers()))
+
+    def __setstate__(self, state: dict) -> None:
+        super().__setstate__(state)
+        if self.__dict__.get("_frozen_versions") is not None:
+            # a loaded (or deep-copied) for_inference() copy: new tensors, new version counters; its
+            # compiled blocks came without graphs (_CompiledBlocks) and build them from these weights
+            self._frozen_versions = self._weight_versions()
 
     def _check_frozen(self) -> None:
         if self._frozen_versions is not None and self._weight_versions() != self._frozen_versions:
@@ -694,7 +710,13 @@ class AdaWorldPolicy(TensorDictModuleBase):
         return td
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        """A policy in an env loop: mode I (``act``); without an action expert, mode II (``imagine``)."""
+        """Mode I (:meth:`act`): the whole chunk ``[*B, T_a, A]`` under ``keys.action``; without an action
+        expert, mode II (:meth:`imagine`).
+
+        Not a step actor: an env expects one ``[*B, A]`` action per step. In an env loop (``env.rollout``,
+        collectors, evaluation) use :func:`awp_rl.collectors.actor.make_chunk_actor`, which executes
+        ``n_action_steps`` actions of each chunk and then replans.
+        """
         return self.act(tensordict) if self.has("action") else self.imagine(tensordict)
 
     def parameter_counts(self) -> dict[str, int]:
@@ -706,6 +728,32 @@ class AdaWorldPolicy(TensorDictModuleBase):
         if self.tokenizer is not None:
             counts["tokenizer"] = sum(p.numel() for p in self.tokenizer.parameters())
         return counts
+
+
+class _CompiledBlocks:
+    """``torch.compile(run_blocks, **kwargs)`` that pickles: its settings travel, not its graphs.
+
+    A compiled function cannot be pickled (``torch.save`` of a compiled policy, multiprocess
+    collectors failed); unpickling compiles anew (lazily, on first call). A deep copy shares it,
+    as it shared the plain compiled function (each copy compiles its own graphs on first use)."""
+
+    def __init__(self, kwargs: dict) -> None:
+        self.kwargs = dict(kwargs)
+        self.fn = torch.compile(run_blocks, **self.kwargs)
+
+    def __call__(self, *args, **kwargs):
+        return self.fn(*args, **kwargs)
+
+    def __reduce__(self):
+        return _CompiledBlocks, (self.kwargs,)
+
+    def __deepcopy__(self, memo) -> "_CompiledBlocks":
+        return self
+
+
+def _batch_size(td: TensorDictBase) -> int:
+    """Samples in ``td``: its batch numel, 1 for an unbatched td (an empty batch ``[0]`` holds none)."""
+    return td.batch_size.numel() if td.batch_dims else 1
 
 
 def _uniform_masks(flow: Flow) -> bool:

@@ -667,6 +667,13 @@ def evaluate_suite(methods: Mapping[str, Any] | Sequence[Method], domains: Mappi
     seeds = check_eval_seeds(seeds, kwargs.get("demo_seeds"))
     items = list(methods.items()) if isinstance(methods, Mapping) else [(m.name, m) for m in methods]
     specs = [_as_method(name, spec) for name, spec in items]
+    renamed = [(key, m.name) for (key, _), m in zip(items, specs) if key != m.name]
+    if renamed:  # the row is labelled by the Method's name: a key naming it otherwise would be lost
+        raise ValueError(f"evaluate_suite: methods {{key: Method}} whose key is not the Method's name: {renamed}")
+    names = [m.name for m in specs]
+    repeated = sorted({n for n in names if names.count(n) > 1})
+    if repeated:  # one table cell (and one reused partial cell) per method and domain
+        raise ValueError(f"evaluate_suite: method names must be unique, got {repeated} more than once")
     if include_random and all(m.name != "random" for m in specs):
         specs.append(random_method())
     if not domains:

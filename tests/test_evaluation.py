@@ -157,6 +157,19 @@ def test_suite_rows_cover_methods_and_domains():
     assert back.result.score == rows[0].result.score and back.domain == rows[0].domain
 
 
+def test_suite_refuses_methods_a_table_could_not_tell_apart():
+    """Two methods of one name made one table cell (the .md kept the last, the .json both, a resumed run
+    reused one cell for both); a ``{key: Method}`` whose key differs from the Method's name lost the key."""
+    policy = _tiny_policy()
+    domains = pusht_domains(shifts=(), image_size=32, history=2)
+    kwargs = dict(n_action_steps=4, max_steps=2, progress=False, include_random=False)
+    with pytest.raises(ValueError, match=r"key is not the Method's name: \[\('AWP \(5 steps\)', 'policy'\)\]"):
+        evaluate_suite({"AWP": Method("AWP", policy=policy), "AWP (5 steps)": Method("policy", policy=policy)},
+                       domains, [1], **kwargs)
+    with pytest.raises(ValueError, match=r"must be unique, got \['AWP'\]"):
+        evaluate_suite([Method("AWP", policy=policy), Method("AWP", policy=policy, num_steps=2)], domains, [1], **kwargs)
+
+
 def test_eval_result_summary():
     r = EvalResult.from_episodes([EpisodeRecord(2, 0.2, False, 300), EpisodeRecord(1, 1.0, True, 50)], 1.5)
     assert [e.seed for e in r.episodes] == [1, 2]

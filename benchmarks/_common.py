@@ -9,8 +9,8 @@ figures measured in the same run are the robust ones. With several threads CPU t
 threads (OpenMP workers also spin while they wait), so use wall time there.
 
 FLOPs. :func:`count_flops` runs the callable once under ``torch.utils.flop_counter.FlopCounterMode``:
-it counts the matmul-like ops (mm, bmm, addmm, convolution, scaled-dot-product attention, forward
-and backward) at 2 FLOPs per multiply-add; element-wise work (norms, activations, RoPE, the
+it counts the matmul-like ops (mm, bmm, addmm, convolution, scaled-dot-product attention — the CPU
+flash kernels with a formula added here — forward and backward) at 2 FLOPs per multiply-add; element-wise work (norms, activations, RoPE, the
 optimiser) is not counted. "Achieved TFLOP/s" is that count over the measured time.
 """
 from __future__ import annotations
@@ -70,9 +70,18 @@ def timeit(fn: Callable[[], object], *, repeats: int = 3, warmup: int = 1, numbe
 
 def count_flops(fn: Callable[[], object]) -> int:
     """Matmul-like FLOPs of one call of ``fn`` (see the module docstring)."""
-    from torch.utils.flop_counter import FlopCounterMode
+    from torch.utils.flop_counter import FlopCounterMode, sdpa_backward_flop_count, sdpa_flop_count
 
-    counter = FlopCounterMode(display=False)
+    aten = torch.ops.aten
+    # FlopCounterMode has no formula for the CPU flash-attention kernels SDPA dispatches to (fp32, and
+    # bf16 past blocks.MATH_ATTENTION_MAX_SCORES): without these they counted 0
+    cpu_sdpa = {
+        aten._scaled_dot_product_flash_attention_for_cpu:
+            lambda q, k, v, *args, out_shape=None, **kwargs: sdpa_flop_count(q, k, v),
+        aten._scaled_dot_product_flash_attention_for_cpu_backward:
+            lambda grad, q, k, v, *args, out_shape=None, **kwargs: sdpa_backward_flop_count(grad, q, k, v),
+    }
+    counter = FlopCounterMode(display=False, custom_mapping=cpu_sdpa)
     with counter:
         fn()
     return int(counter.get_total_flops())

@@ -153,10 +153,14 @@ def main() -> None:
     full = measure.times[: rows[1][4]]  # the "adapt" mode's measurements ran with --num-steps
     # per executed chunk: n_action_steps env steps (median step of the frozen mode, a non-planning
     # step) + one plan [+ updates_per_sample updates + one measurement]; medians resist load drift
-    chunk = args.n_action_steps * rows[0][2] / 1e3 + statistics.median(plan.times)
-    upd = hook.updates_per_sample * statistics.median(update.times)
-    print(f"\nratio from component medians (per chunk): adapt {(chunk + upd + statistics.median(full)) / chunk:.3f}, "
-          f"no discrepancy {(chunk + upd) / chunk:.3f}")
+    if not (plan.times and update.times and full):
+        print("\nno AdaOL transition completed in the timed steps (the ratios above did no adaptation): "
+              "raise --steps (one transition needs T_c + T_a steps and the imagined frames after them)")
+    else:
+        chunk = args.n_action_steps * rows[0][2] / 1e3 + statistics.median(plan.times)
+        upd = hook.updates_per_sample * statistics.median(update.times)
+        print(f"\nratio from component medians (per chunk): adapt {(chunk + upd + statistics.median(full)) / chunk:.3f}, "
+              f"no discrepancy {(chunk + upd) / chunk:.3f}")
     print(f"\none plan (mode I, {args.num_steps} steps): {ms(plan.times):.1f} ms;  one online update: "
           f"{ms(update.times):.1f} ms;  one discrepancy measurement ({args.num_steps} steps): {ms(full):.1f} ms (medians)")
     # how much two threads can overlap here: the ceiling of the background modes' gain

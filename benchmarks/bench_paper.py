@@ -42,6 +42,7 @@ sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import _common as C  # noqa: E402
 
 PAPER_DEPTH = 28
+CACHED_STEPS = 6  # the cached denoising step = (T(6 steps) - T(1 step)) / 5
 
 
 def _stand_in_tokenizer():
@@ -125,9 +126,12 @@ def worker(cfg: dict) -> dict:
         out["uncached_step"] = C.timeit(lambda: policy.velocity(flow, t, p.state, p.text), repeats=args.repeats,
                                         warmup=1).__dict__
         out["uncached_gflop"] = C.count_flops(lambda: policy.velocity(flow, t, p.state, p.text)) / 1e9
+        # the cached step as the slope between 1 and K steps (one 2-1 difference drowned in noise at
+        # small slices and went negative); the known-token pass = the 1-step sample minus one step
         one = C.timeit(lambda: policy.sample(flow, p.state, p.text, num_steps=1), repeats=args.repeats, warmup=1)
-        two = C.timeit(lambda: policy.sample(flow, p.state, p.text, num_steps=2), repeats=args.repeats, warmup=0)
-        out["cached_1step"], out["cached_2steps"] = one.__dict__, two.__dict__
+        many = C.timeit(lambda: policy.sample(flow, p.state, p.text, num_steps=CACHED_STEPS), repeats=args.repeats,
+                        warmup=1)
+        out["cached_1step"], out["cached_ksteps"] = one.__dict__, many.__dict__
     out["maxrss_mode1_mib"] = C.maxrss_mib()
 
     add_lora(policy, rank=16, layers=4, targets=("attention",), seed=0)
@@ -156,7 +160,7 @@ def main(argv=None) -> None:
     parser.add_argument("--image-size", type=int, default=256)
     parser.add_argument("--text-tokens", type=int, default=512,
                         help="T5 prompt tokens the world model cross-attends to (Cosmos: 512; 0: no text)")
-    parser.add_argument("--repeats", type=int, default=1)
+    parser.add_argument("--repeats", type=int, default=1, help="timed runs per figure (best of); 3+ for --depth slices")
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--clock", choices=["wall", "cpu"], default="wall")
     parser.add_argument("--max-gib", type=float, default=12.0, help="data memory the worker may use")
@@ -179,14 +183,19 @@ def main(argv=None) -> None:
     sec = lambda r, k: r[k][args.clock]
 
     def figures(r):
+        step = (sec(r, "cached_ksteps") - sec(r, "cached_1step")) / (CACHED_STEPS - 1)
         return {"uncached": sec(r, "uncached_step"),
-                "known pass": 2 * sec(r, "cached_1step") - sec(r, "cached_2steps"),
-                "cached step": sec(r, "cached_2steps") - sec(r, "cached_1step"),
+                "known pass": sec(r, "cached_1step") - step,
+                "cached step": step,
                 "update": sec(r, "adaol_update"),
                 "peak mode I": r["maxrss_mode1_mib"] / 1024, "peak update": r["maxrss_update_mib"] / 1024,
                 "params": sum(r["params"].values()) / 1e9}
 
     fig = {d: figures(r) for d, r in results.items()}
+    for depth, f in fig.items():
+        if f["cached step"] <= 0:
+            print(f"warning: at depth {depth} the cached step came out {f['cached step']:.3f} s (timing noise "
+                  "above its cost): raise --repeats")
     if args.depth:  # linear in depth: value(28) = value(N) + (28 - N) * (value(2N) - value(N)) / N
         n = args.depth
         fig[PAPER_DEPTH] = {k: fig[n][k] + (PAPER_DEPTH - n) * (fig[2 * n][k] - fig[n][k]) / n for k in fig[n]}

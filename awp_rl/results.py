@@ -102,6 +102,31 @@ def _ordered(values: Iterable[str]) -> list[str]:
     return list(dict.fromkeys(values))
 
 
+def _cells(rows: Sequence[SuiteRow]) -> dict[tuple[str, str], Any]:
+    """``{(method, domain): result}``; a ``(method, domain)`` that comes twice is an error (a table
+    shows one cell per pair, so one of the rows would silently be dropped from it)."""
+    cell, dupes = {}, []
+    for r in rows:
+        key = (r.method, r.domain)
+        if key in cell and key not in dupes:
+            dupes.append(key)
+        cell[key] = r.result
+    if dupes:
+        raise ValueError("rows with the same (method, domain) cell: "
+                         + ", ".join(f"({m!r}, {d!r})" for m, d in dupes)
+                         + " (rename one of the methods, or drop the duplicate rows)")
+    return cell
+
+
+def _best_texts(cell: Mapping[tuple[str, str], Any], methods: Sequence[str], domains: Sequence[str]) -> dict:
+    """Per domain: the 3-decimal text of the best finite score (``None``: no finite score)."""
+    best = {}
+    for d in domains:
+        scores = [cell[m, d].score for m in methods if (m, d) in cell and math.isfinite(cell[m, d].score)]
+        best[d] = f"{max(scores):.3f}" if scores else None
+    return best
+
+
 def results_table(rows: Iterable[SuiteRow | Mapping], *, methods: Sequence[str] | None = None,
                   domains: Sequence[str] | None = None, success: bool = True, sem: bool = False,
                   bold_best: bool = True) -> str:
@@ -112,7 +137,10 @@ def results_table(rows: Iterable[SuiteRow | Mapping], *, methods: Sequence[str] 
         methods, domains: order (and subset) of rows and columns; default: first-seen order.
         success: append the success rate in parentheses.
         sem: append ``± standard error`` of the score.
-        bold_best: bold the best score of each column.
+        bold_best: bold the best finite score of each column (every cell that shows it at 3 decimals).
+
+    Raises:
+        ValueError: two rows with the same ``(method, domain)`` (named in the message).
 
     >>> from awp_rl.evaluation import EpisodeRecord, EvalResult, SuiteRow
     >>> r = lambda m, d, x: SuiteRow(m, d, EvalResult.from_episodes([EpisodeRecord(0, x, x > 0.9, 10)], 1.0))
@@ -127,8 +155,8 @@ def results_table(rows: Iterable[SuiteRow | Mapping], *, methods: Sequence[str] 
         raise ValueError("results_table needs at least one row")
     methods = list(methods) if methods is not None else _ordered(r.method for r in rows)
     domains = list(domains) if domains is not None else _ordered(r.domain for r in rows)
-    cell = {(r.method, r.domain): r.result for r in rows}
-    best = {d: max((cell[m, d].score for m in methods if (m, d) in cell), default=None) for d in domains}
+    cell = _cells(rows)
+    best = _best_texts(cell, methods, domains)
     lines = ["| method | " + " | ".join(domain_label(d) for d in domains) + " |",
              "|---" * (len(domains) + 1) + "|"]
     for m in methods:
@@ -139,7 +167,7 @@ def results_table(rows: Iterable[SuiteRow | Mapping], *, methods: Sequence[str] 
                 cells.append("–")
                 continue
             text = f"{res.score:.3f}"
-            if bold_best and res.score == best[d] and len(methods) > 1:
+            if bold_best and best[d] is not None and text == best[d] and len(methods) > 1:  # ties shown alike
                 text = f"**{text}**"
             if sem:
                 text += f" ± {res.score_sem:.3f}"
@@ -157,10 +185,10 @@ def adaol_gains(rows: Iterable[SuiteRow | Mapping], base: str = "AWP", adapted: 
     the difference is paired by seed — each seed starts both policies from the same scene, so the
     scene's difficulty cancels — and ``gain_sem`` is the standard error of the mean per-seed
     difference (``paired`` True). Otherwise it is that of two independent means (``paired`` False).
-    ``unpaired_sem`` is always the latter.
+    ``unpaired_sem`` is always the latter. Two rows with the same ``(method, domain)`` are a ValueError.
     """
     rows = _rows(rows)
-    cell = {(r.method, r.domain): r.result for r in rows}
+    cell = _cells(rows)
     out = []
     for d in _ordered(r.domain for r in rows):
         if (base, d) not in cell or (adapted, d) not in cell:
@@ -208,10 +236,14 @@ def write_results(rows: Iterable[SuiteRow | Mapping], out_dir: str | os.PathLike
         out_dir: e.g. :func:`results_dir` ``("pusht")``.
         name: file stem.
         title: heading of the markdown file.
-        meta: JSON-serialisable facts of the run (config, seeds, timings), in both files.
+        meta: JSON-serialisable facts of the run (config, seeds, timings), in both files; its
+            ``adaol_gains`` is replaced by the gains this text lists (dropped when it lists none).
         adaol: ``(base, adapted)`` method names whose per-domain gain is listed under the table.
         score_text: what the score is, for the caption (default: the PushT score).
         **table_kwargs: passed to :func:`results_table`.
+
+    Raises:
+        ValueError: two rows with the same ``(method, domain)``.
 
     >>> import tempfile
     >>> from awp_rl.evaluation import EpisodeRecord, EvalResult, SuiteRow
@@ -221,7 +253,9 @@ def write_results(rows: Iterable[SuiteRow | Mapping], out_dir: str | os.PathLike
     (['json', 'md'], 0.9)
     """
     rows = _rows(rows)
+    _cells(rows)  # refuse a doubled (method, domain): the .md would show one row, the .json both
     meta = dict(meta or {})
+    meta.pop("adaol_gains", None)  # a loaded file's gains: replaced by (only) what this text shows
     out_dir = Path(out_dir)
     n_seeds = sorted({r.result.n_episodes for r in rows})
     parts = [f"# {title or name}", "", results_table(rows, **table_kwargs), "",
@@ -232,7 +266,7 @@ def write_results(rows: Iterable[SuiteRow | Mapping], out_dir: str | os.PathLike
         if gains:
             parts += ["", f"AdaOL ({adaol[1]} vs {adaol[0]}, score difference ± standard error):", "",
                       _gains_text(gains, *adaol)]
-            meta.setdefault("adaol_gains", gains)
+            meta["adaol_gains"] = gains
     if meta:
         parts += ["", "```json", json.dumps(meta, indent=2, sort_keys=True, default=str), "```"]
     md = atomic_write_text(out_dir / f"{name}.md", "\n".join(parts) + "\n")
@@ -276,7 +310,7 @@ def plot_scores(rows: Iterable[SuiteRow | Mapping], path: str | os.PathLike, *, 
     rows = _rows(rows)
     methods = list(methods) if methods is not None else _ordered(r.method for r in rows)
     domains = list(domains) if domains is not None else _ordered(r.domain for r in rows)
-    cell = {(r.method, r.domain): r.result for r in rows}
+    cell = _cells(rows)
     fig = _figure(max(5.0, 1.2 * len(domains) * max(1, len(methods)) / 2), 3.5)
     ax = fig.add_subplot(1, 1, 1)
     width = 0.8 / max(1, len(methods))

@@ -185,3 +185,53 @@ def test_a_single_seed_cannot_tell_whether_adaol_helped():
     (g,) = adaol_gains(rows)
     assert g["n_seeds"] == 1 and g["gain_sem"] == 0.0
     assert _gains_text([g], "AWP", "AWP(ol)").endswith("1 seeds): too few seeds to tell")
+
+
+def _row(method, domain, *scores):
+    return SuiteRow(method, domain, EvalResult.from_episodes(
+        [EpisodeRecord(s, float(x), False, 10) for s, x in enumerate(scores)], 1.0))
+
+
+def test_a_doubled_method_domain_cell_is_refused_by_name(tmp_path):
+    """Two rows with the same (method, domain): the table would show one of them and the JSON keep
+    both; results_table, adaol_gains, write_results and plot_scores refuse, naming the cell."""
+    rows = [_row("AWP", "original", 0.9, 0.8), _row("AWP(ol)", "original", 0.5, 0.4),
+            _row("AWP", "original", 0.1, 0.2), _row("random", "light", 0.5, 0.5)]
+    match = r"\('AWP', 'original'\)"
+    for call in (lambda: results_table(rows), lambda: adaol_gains(rows), lambda: plot_scores(rows, tmp_path / "s.png"),
+                 lambda: write_results(rows, tmp_path)):
+        with pytest.raises(ValueError, match=match):
+            call()
+    assert not list(tmp_path.iterdir())  # nothing half written
+    assert "| random |" in results_table(rows[:2] + rows[3:])  # one row per cell is fine
+
+
+def test_rewritten_results_show_one_set_of_adaol_gains(tmp_path):
+    """Re-rendering a loaded file (load_results -> write_results) replaces its stored adaol_gains
+    with the gains the text lists, in both the JSON and the markdown's json block."""
+    rows = [_row("AWP", "original", 0.2, 0.6, 0.4), _row("AWP(ol)", "original", 0.3, 0.8, 0.4)]
+    stale = [{"domain": "original", "gain": -1.0, "gain_sem": 9.0, "paired": False}]
+    paths = write_results(rows, tmp_path, name="x", meta={"run": 1, "adaol_gains": stale})
+    fresh = adaol_gains(rows)
+    assert json.loads(paths["json"].read_text())["meta"]["adaol_gains"] == fresh
+    block = paths["md"].read_text().split("```json")[1].split("```")[0]
+    assert json.loads(block)["adaol_gains"] == fresh and f"{fresh[0]['gain_sem']:.3f}" in paths["md"].read_text()
+    # and a text listing no gains keeps none
+    paths = write_results(rows[:1], tmp_path, name="y", meta={"run": 1, "adaol_gains": stale})
+    assert "adaol_gains" not in json.loads(paths["json"].read_text())["meta"]
+    assert "adaol_gains" not in paths["md"].read_text()
+
+
+def test_bold_marks_the_best_finite_score_and_its_ties_at_three_decimals():
+    """The best cell of a column is the best finite score whatever the rows' order (a NaN row used
+    to hide it or not depending on where it stood), and every cell showing the same 3-decimal
+    text is bold."""
+    def bold(rows):
+        return {line.split(" | ")[0][2:]: "**" in line for line in results_table(rows).splitlines()[2:]}
+
+    a, b = _row("A", "original", float("nan")), _row("B", "original", 0.5)
+    assert bold([a, b]) == bold([b, a]) == {"A": False, "B": True}
+    assert bold([a, _row("C", "original", float("nan"))]) == {"A": False, "C": False}  # no finite score
+    ties = [_row("A", "original", 0.2221), _row("B", "original", 0.2224), _row("C", "original", 0.2216),
+            _row("D", "original", 0.2214)]
+    assert bold(ties) == {"A": True, "B": True, "C": True, "D": False}  # A-C show 0.222, D 0.221

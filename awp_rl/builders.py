@@ -335,7 +335,7 @@ def make_normalizers(cfg: Any, storage):
 def make_sampler(cfg: Any, storage, *, rank: int = 0, batch_size: int | None = None):
     """Training windows over ``storage`` (``model.horizons``; ``train.batch_size`` per process).
 
-    The sampler of process ``rank`` is seeded with ``seed + rank``: each DDP replica sees other windows.
+    The sampler of process ``rank`` is seeded with ``seed·1000 + rank``: each DDP replica sees other windows.
     """
     from awp_rl.data.windows import make_window_sampler
 
@@ -706,19 +706,12 @@ def make_methods(cfg: Any, policy, storage=None) -> dict[str, Any]:
     if _get(cfg, "eval.adaol.enabled", False):
         # the paper's protocol per domain on a copy of the pre-trained policy: the first
         # adapt_fraction of the seeds adapt online (LoRA, mode-II loss), the rest run frozen
+        # (its trials are scored like the other rows: run_evaluation passes the suite's score_key,
+        # which adaol_method forwards to the protocol; the reward stays the env's reward)
         n = int(_get(cfg, "eval.n_episodes", 20))
-        key = score_key(cfg)
-        extra = {"reward_key": key} if key else {}  # trials scored like the other rows
         method = adaol_method(
             policy, adapt_trials=int(round(float(_get(cfg, "eval.adaol.adapt_fraction", 0.5)) * n)),
-            hook_kwargs=_plain(_get(cfg, "eval.adaol.hook", {})) or {}, **extra)
-        if key:
-            inner = method.evaluate
-
-            def evaluate(*args, score_key=None, **kwargs):  # the protocol scores by reward_key instead
-                return inner(*args, **kwargs)
-
-            method.evaluate = evaluate
+            hook_kwargs=_plain(_get(cfg, "eval.adaol.hook", {})) or {})
         method.num_steps = _get(cfg, "eval.num_steps", None)
         methods["AWP(ol)"] = method
     if _get(cfg, "baselines.diffusion_actor.enabled", False):

@@ -241,3 +241,45 @@ def test_resume_continues_the_windows_exactly(tmp_path):
     assert straight._batch_size() == cfg.train.batch_size == 2
     # the tokenizer-frame helper builds one without a sampler
     assert recipe.LiberoWindows(None, None, 32, ("pixels",)).generator is None
+
+
+def test_results_are_named_after_the_run_and_captioned_with_the_libero_score(tmp_path, monkeypatch):
+    """main's write_results: the caption says the per-episode maximum reward (not PushT's coverage),
+    and the files are <results_dir>/<name>.md|json (``+name=...``; ``results`` by default, as before),
+    so one run no longer overwrites another's."""
+    from types import SimpleNamespace
+
+    from awp_rl.evaluation import EpisodeRecord, EvalResult, SuiteRow
+
+    recipe = _recipe()
+
+    class NoTraining:  # the training side has its own tests
+        def __init__(self, policy, *args, **kwargs):
+            self.eval_policy, self.step = policy, 0
+
+        def resume(self):
+            return False
+
+        def train(self):
+            return SimpleNamespace(steps=0, seconds=0.0, samples_per_second=0.0, final_loss=0.0)
+
+        def save(self):
+            return "last.pt"
+
+    rows = [SuiteRow("AWP", f"task {i}",
+                     EvalResult.from_episodes([EpisodeRecord(s, 1.0, True, 5) for s in range(2)], 0.0))
+            for i in range(2)]
+    monkeypatch.setattr(recipe, "check_requirements", lambda cfg: None)  # no libero package here
+    monkeypatch.setattr(recipe, "Trainer", NoTraining)
+    monkeypatch.setattr(recipe, "evaluate_libero", lambda cfg, policy, text=None: rows)
+    ds = _write_fake_libero(tmp_path / "ds")
+    base = [f"data.path={ds}", f"output_dir={tmp_path / 'out'}", f"results_dir={tmp_path / 'results'}",
+            "eval.enabled=true", *TINY]
+    recipe.main(_cfg(*base))
+    recipe.main(_cfg(*base, "+name=run2"))
+    assert sorted(p.name for p in (tmp_path / "results").iterdir()) == ["results.json", "results.md",
+                                                                         "run2.json", "run2.md"]
+    for stem in ("results", "run2"):
+        md = (tmp_path / "results" / f"{stem}.md").read_text()
+        assert "Score = mean over evaluation seeds of the per-episode maximum reward;" in md
+        assert "PushT" not in md and "coverage" not in md

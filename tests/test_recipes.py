@@ -390,3 +390,124 @@ def test_contact_scores_by_coverage_unless_told_otherwise(monkeypatch, tmp_path)
         cfg = {**base, "results_dir": str(tmp_path), "eval": {**base["eval"], **({} if score == "absent" else {"score_key": score})}}
         builders.write_report(cfg, [])
     assert texts == [results.CONTACT_SCORE_TEXT, "the per-episode maximum of the reward"]
+
+
+def test_contact_adaol_row_sums_the_reward_and_scores_by_coverage(monkeypatch):
+    """make_methods' AWP(ol) row on the contact task: each episode's total_reward is the sum of the
+    env's reward (not of the coverage, as when the row was run with reward_key=coverage) and its
+    score the per-episode maximum of the coverage, like the AWP row's."""
+    from torchrl.envs import Transform
+
+    from awp_rl import builders
+
+    cfg = builders.as_config({"env": {"name": "contact", "image_size": 32, "max_steps": 80},
+                              "eval": {"n_episodes": 2, "max_steps": 80, "domains": ["original"],
+                                       "random_baseline": False,
+                                       "adaol": {"enabled": True,
+                                                 "hook": {"lr": 1e-3, "lora": {"rank": 2, "layers": 1}}}},
+                              "model": {"preset": "tiny", "num_steps": 2}})
+
+    class Record(Transform):  # what the env hands back each step
+        def __init__(self, log):
+            super().__init__()
+            self.log = log
+
+        def _step(self, tensordict, next_tensordict):
+            self.log.append((float(next_tensordict.get("reward").sum()), float(next_tensordict.get("coverage").max())))
+            return next_tensordict
+
+    logs: dict[int, list] = {}
+    make_domains = builders.make_domains
+
+    def recorded_domains(cfg, domains=None):
+        def wrap(factory):
+            return lambda seed: factory(seed).append_transform(Record(logs.setdefault(int(seed), [])))
+        return {name: wrap(f) for name, f in make_domains(cfg, domains).items()}
+
+    monkeypatch.setattr(builders, "make_domains", recorded_domains)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        torch.manual_seed(0)
+        policy = builders.make_policy(cfg)
+        methods = builders.make_methods(cfg, policy)
+        (row,) = builders.run_evaluation(cfg, {"AWP(ol)": methods["AWP(ol)"]}, progress=False)
+    finally:
+        torch.set_num_threads(threads)
+    assert row.method == "AWP(ol)" and set(logs) == {e.seed for e in row.result.episodes}
+    for e in row.result.episodes:
+        rewards, coverage = zip(*logs[e.seed])
+        assert e.steps == len(rewards)
+        assert e.total_reward == pytest.approx(sum(rewards), abs=1e-6)
+        assert e.score == pytest.approx(max(coverage), abs=1e-6)  # scored by the coverage, as before
+    # the run tells the two apart: some episode's coverage does not sum to its reward
+    assert any(abs(sum(c for _, c in log) - sum(r for r, _ in log)) > 1e-3 for log in logs.values())
+
+
+def test_table_refuses_adaol_rows_of_other_settings_under_one_label(tmp_path):
+    """table.merge: an AdaOL row merged under a label the table already has must share that label's
+    AdaOL settings (adapt_trials, the protocol's lr / updates_per_sample, the run's eval.adaol);
+    the error names the setting. Under a new label it merges, and unrecorded settings are not compared."""
+    from awp_rl.evaluation import EpisodeRecord, EvalResult, SuiteRow
+    from awp_rl.results import write_results
+
+    table = _load_table()
+
+    def row(method, domain, **info):
+        return SuiteRow(method, domain, EvalResult.from_episodes([EpisodeRecord(s, 0.5, False, 300) for s in range(4)],
+                                                                 1.0, max_steps=300, n_action_steps=8, **info))
+
+    def run(name, adapt_trials=2, lr=1e-3, updates=2, fraction=0.5, hook_lr=1e-3, config=True, domain="light"):
+        adaol = {"enabled": True, "adapt_fraction": fraction, "hook": {"lr": hook_lr}}
+        meta = {"config": {"env": {"name": "pusht"}, "eval": {"score_key": None, "adaol": adaol}}} if config else {}
+        domain = "original" if name == "main" else domain
+        write_results([row("AWP", domain), row("AWP(ol)", domain, adapt_trials=adapt_trials,
+                                               protocol={"lr": lr, "updates_per_sample": updates})],
+                      tmp_path, name=name, meta=meta)
+
+    run("main")
+    run("same")
+    run("trials", adapt_trials=4)
+    run("lr", lr=1e-2)
+    run("updates", updates=1)
+    run("fraction", fraction=1.0)
+    run("hook", hook_lr=1e-2)
+    run("noconfig", config=False)
+    split = lambda r: [(r, "AWP", "AWP"), (r, "AWP(ol)", "AWP(ol)")]  # noqa: E731
+    for name, setting in (("trials", r"adapt_trials=4.*adapt_trials=2 \('main'\)"),
+                          ("lr", r"protocol lr=0\.01.*protocol lr=0\.001"),
+                          ("updates", "protocol updates_per_sample=1.*updates_per_sample=2"),
+                          ("fraction", r"eval\.adaol\.adapt_fraction=1\.0.*0\.5"),
+                          ("hook", r"eval\.adaol\.hook\.lr=0\.01.*0\.001")):
+        with pytest.raises(ValueError, match=rf"run '{name}' \(AWP\(ol\), light\) ran AdaOL with {setting}"):
+            table.merge(tmp_path, "main", split(name))
+    rows, _ = table.merge(tmp_path, "main", split("same") + [("lr", "AWP(ol)", "AWP(ol), lr 1e-2")])
+    assert {(r.method, r.domain) for r in rows} == {("AWP", "original"), ("AWP(ol)", "original"), ("AWP", "light"),
+                                                   ("AWP(ol)", "light"), ("AWP(ol), lr 1e-2", "light")}
+    rows, _ = table.merge(tmp_path, "main", split("noconfig"))  # no config: its rows' own settings agree
+    assert len(rows) == 4
+    # a later row under a label the merge itself added is held to the first one's settings
+    run("trials_color", adapt_trials=4, domain="color")
+    with pytest.raises(ValueError, match=r"run 'trials_color'.*adapt_trials=4.*adapt_trials=2 \('lr'\)"):
+        table.merge(tmp_path, "main", [("lr", "AWP(ol)", "x"), ("trials_color", "AWP(ol)", "x")])
+
+
+def test_table_refuses_rows_of_another_task(tmp_path):
+    """table.merge refuses a run of another task (config env.name) even when eval.score_key agrees;
+    a run that does not record its task still merges."""
+    from awp_rl.evaluation import EpisodeRecord, EvalResult, SuiteRow
+    from awp_rl.results import write_results
+
+    table = _load_table()
+    row = SuiteRow("AWP", "original", EvalResult.from_episodes([EpisodeRecord(s, 0.5, False, 300) for s in range(3)],
+                                                               1.0, max_steps=300, n_action_steps=8))
+    for name, task in (("pusht_run", "pusht"), ("contact_run", "contact"), ("pusht_2", "pusht")):
+        write_results([row], tmp_path, name=name, meta={"config": {"env": {"name": task}, "eval": {"score_key": None}}})
+    write_results([row], tmp_path, name="old", meta={"config": {"eval": {"score_key": None}}})
+    write_results([row], tmp_path, name="older")
+    with pytest.raises(ValueError, match=r"run 'contact_run'.*env\.name='contact'.*env\.name='pusht' \('pusht_run'\)"):
+        table.merge(tmp_path, "pusht_run", [("contact_run", "AWP", "contact AWP")])
+    with pytest.raises(ValueError, match=r"run 'contact_run'.*'contact'.*'pusht' \('pusht_2'\)"):  # main records none
+        table.merge(tmp_path, "old", [("pusht_2", "AWP", "b"), ("contact_run", "AWP", "c")])
+    rows, _ = table.merge(tmp_path, "pusht_run", [("pusht_2", "AWP", "b"), ("old", "AWP", "c"), ("older", "AWP", "d")])
+    assert [r.method for r in rows] == ["AWP", "b", "c", "d"]

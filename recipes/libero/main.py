@@ -428,7 +428,10 @@ def main(cfg: DictConfig) -> None:
 
         rows = evaluate_libero(cfg, trainer.eval_policy, text)
         mean = sum(r.result.success_rate for r in rows) / len(rows)
-        paths = write_results(rows, Path(cfg.results_dir), title=f"AWP on {cfg.env.suite}",
+        # the caption's score is LIBERO's (not PushT's coverage); name=<run> (+name=... on the command
+        # line: config.yaml has none) keeps one run from overwriting another's results.md
+        paths = write_results(rows, Path(cfg.results_dir), name=str(cfg.get("name", None) or "results"),
+                              title=f"AWP on {cfg.env.suite}", score_text="the per-episode maximum reward",
                               meta={"mean_success": mean, "suite": str(cfg.env.suite),
                                     "trials_per_task": int(cfg.eval.n_trials)})
         print(f"[eval] mean success {mean:.3f}; {paths['md']}", flush=True)

@@ -8,10 +8,14 @@ reads ``results/pusht/<run>.json`` (written by ``main.py name=<run> ...``) and w
 ``results/pusht/small_table.md|json``. ``run:method=label`` takes another row than ``AWP`` (e.g.
 ``main:random=random``); with the same label as a row of the main run it adds that row's cells in
 other domains (an evaluation split over processes, e.g. ``small_lc:AWP(ol)=AWP(ol)``). Every run
-must have used the same evaluation seeds and protocol (each row's recorded ``max_steps`` and
-``n_action_steps``, the run's ``eval.score_key``; ``num_steps`` and ``num_envs`` may differ), and no
-cell may come twice. The caption's score wording follows the main run's recorded task
-(``config.env.name``, else ``config.eval.score_key``), the folder name only when neither is stored.
+must have used the same task (``config.env.name``), evaluation seeds and protocol (each row's
+recorded ``max_steps`` and ``n_action_steps``, the run's ``eval.score_key``; ``num_steps`` and
+``num_envs`` may differ), and no cell may come twice. An AdaOL row merged under a label the table
+already has must also share that label's AdaOL settings (the row's ``adapt_trials`` and protocol
+``lr`` / ``updates_per_sample``, the run's ``eval.adaol``); under a new label it may differ. A
+setting a file does not record is not compared. The caption's score wording follows the main run's
+recorded task (``config.env.name``, else ``config.eval.score_key``), the folder name only when
+neither is stored.
 """
 from __future__ import annotations
 
@@ -25,6 +29,9 @@ from awp_rl.results import CONTACT_SCORE_TEXT, load_results, results_table, writ
 # per-row evaluation settings (EvalResult.info) that must agree across the merged rows; num_steps
 # (the sampling-steps ablation) and num_envs (batching only) are deliberately not compared
 ROW_PROTOCOL = ("max_steps", "n_action_steps")
+# AdaOL settings that the rows shown under one label must share: (name, where it is read from)
+ADAOL_ROW_SETTINGS = (("adapt_trials", ("adapt_trials",)), ("protocol lr", ("protocol", "lr")),
+                      ("protocol updates_per_sample", ("protocol", "updates_per_sample")))
 _MISSING = object()
 
 
@@ -42,11 +49,49 @@ def _score_key(meta: dict):
     return ev.get("score_key", _MISSING) if isinstance(ev, dict) else _MISSING
 
 
+def _task(meta: dict):
+    """The run's ``env.name``, or ``None`` when the file lacks it."""
+    env = _config(meta).get("env")
+    return env.get("name") if isinstance(env, dict) else None
+
+
+def _is_adaol(row: SuiteRow) -> bool:
+    """An AdaOL protocol row (``adaol_method`` records its trials / protocol / adapt_trials)."""
+    return any(k in row.result.info for k in ("protocol", "adapt_trials", "trials"))
+
+
+def _adaol_settings(row: SuiteRow, meta: dict) -> dict:
+    """The AdaOL settings an AdaOL row records (``{}`` for other rows): the row's ``adapt_trials``
+    and protocol ``lr`` / ``updates_per_sample``, each entry of its run's ``eval.adaol`` (as
+    ``eval.adaol.hook.lr`` ...; not ``enabled``)."""
+    if not _is_adaol(row):
+        return {}
+    out = {}
+    for name, path in ADAOL_ROW_SETTINGS:
+        value = row.result.info
+        for k in path:
+            value = value.get(k) if isinstance(value, dict) else None
+        if value is not None:
+            out[name] = value
+    ev = _config(meta).get("eval")
+
+    def flat(prefix, value):  # one setting per leaf: a key one file lacks is not compared
+        if isinstance(value, dict):
+            for k, v in value.items():
+                if prefix != "eval.adaol" or k != "enabled":
+                    flat(f"{prefix}.{k}", v)
+        elif value is not None:
+            out[prefix] = value
+
+    if isinstance(ev, dict) and isinstance(ev.get("adaol"), dict):
+        flat("eval.adaol", ev["adaol"])
+    return out
+
+
 def score_text(meta: dict, results_dir: Path) -> str | None:
     """The caption's score wording: from the run's recorded task (``env.name``), else its score key,
     else (older files) the results folder's name."""
-    env = _config(meta).get("env")
-    task = env.get("name") if isinstance(env, dict) else None
+    task = _task(meta)
     if task is None:
         key = _score_key(meta)
         task = results_dir.name if key is _MISSING else ("contact" if key == "coverage" else "pusht")
@@ -61,12 +106,31 @@ def merge(results_dir: Path, main: str, ablations: list[tuple[str, str, str]]) -
     # n_action_steps); a field no main row records is taken from the first merged row that does
     protocol = {f: {r.result.info[f]: main for r in rows if r.result.info.get(f) is not None} for f in ROW_PROTOCOL}
     main_key = _score_key(meta)
+    # the table's task: the main run's env.name, else that of the first merged run recording one
+    task = (_task(meta), main) if _task(meta) is not None else None
+    # per row label: each AdaOL setting's recorded values (as [(value, run)]) of the rows under it
+    adaol: dict[str, dict[str, list]] = {}
+
+    def note_adaol(label, row, row_meta, run):
+        for name, value in _adaol_settings(row, row_meta).items():
+            seen = adaol.setdefault(label, {}).setdefault(name, [])
+            if all(v != value for v, _ in seen):
+                seen.append((value, run))
+
+    for r in rows:
+        note_adaol(r.method, r, meta, main)
     meta = {"runs": {main: "main"}, "main_meta": meta}
     for run, method, label in ablations:
         extra, extra_meta = load_results(results_dir / f"{run}.json")
         key = _score_key(extra_meta)
         if key is not _MISSING and main_key is not _MISSING and key != main_key:
             raise ValueError(f"run {run!r} was evaluated with eval.score_key={key!r}, {main!r} with {main_key!r}")
+        run_task = _task(extra_meta)
+        if run_task is not None:
+            if task is not None and run_task != task[0]:
+                raise ValueError(f"run {run!r} is of the task env.name={run_task!r}, the table's rows of "
+                                 f"env.name={task[0]!r} ({task[1]!r})")
+            task = task or (run_task, run)
         picked = [r for r in extra if r.method == method]
         if not picked:
             raise ValueError(f"run {run!r} has no {method!r} row (it has: {sorted({r.method for r in extra})})")
@@ -84,6 +148,13 @@ def merge(results_dir: Path, main: str, ablations: list[tuple[str, str, str]]) -
                 protocol[f].setdefault(value, run)
             if (label, r.domain) in cells:
                 raise ValueError(f"run {run!r}: the table already has a {label!r} cell for {r.domain!r}")
+            for name, value in _adaol_settings(r, extra_meta).items():
+                seen = adaol.get(label, {}).get(name, [])
+                if seen and all(v != value for v, _ in seen):
+                    theirs = ", ".join(f"{v!r} ({src!r})" for v, src in seen)
+                    raise ValueError(f"run {run!r} ({method}, {r.domain}) ran AdaOL with {name}={value!r}, the "
+                                     f"table's {label!r} rows with {name}={theirs} (merge it under another label)")
+            note_adaol(label, r, extra_meta, run)
             cells.add((label, r.domain))
             rows.append(SuiteRow(label, r.domain, r.result))
         meta["runs"][f"{run}:{method}"] = label

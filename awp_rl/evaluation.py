@@ -571,7 +571,8 @@ def protocol_to_eval_result(protocol_result, wall_time_s: float | None = None, *
     trials; ``info`` keeps the per-trial records (``info["trials"]``, what
     :func:`awp_rl.results.plot_adaol_trials` reads) and the per-phase summary."""
     trials = list(protocol_result.trials)
-    episodes = [EpisodeRecord(seed=int(t.seed), max_reward=float(t.score), success=bool(t.success), steps=int(t.steps),
+    episodes = [EpisodeRecord(seed=int(t.seed), max_reward=float(t.score if t.max_reward is None else t.max_reward),
+                              success=bool(t.success), steps=int(t.steps),
                               total_reward=float(t.total_reward), score=float(t.score)) for t in trials]
     if wall_time_s is None:
         wall_time_s = sum(float(t.wall_time_s) for t in trials)

@@ -119,6 +119,12 @@ def test_score_key_scores_by_that_entry():
     by_reward = run_adaol_protocol(policy, factory, **kwargs).trials[0]
     by_score = run_adaol_protocol(policy, factory, score_key="coverage", **kwargs).trials[0]
     assert by_score.score == pytest.approx(by_reward.score + 10.0)
+    # the episode's largest reward stays the reward's (AWP(ol) rows' max_reward, as evaluate_policy's)
+    from awp_rl.evaluation import protocol_to_eval_result
+
+    assert by_score.max_reward == pytest.approx(by_reward.score) == pytest.approx(by_reward.max_reward)
+    episode = protocol_to_eval_result(run_adaol_protocol(policy, factory, score_key="coverage", **kwargs)).episodes[0]
+    assert episode.max_reward == pytest.approx(by_reward.score) and episode.score == pytest.approx(by_score.score)
 
 
 def test_success_comes_from_the_steps_and_a_failing_close_restores_the_mode():

@@ -440,6 +440,7 @@ def test_contact_adaol_row_sums_the_reward_and_scores_by_coverage(monkeypatch):
         assert e.steps == len(rewards)
         assert e.total_reward == pytest.approx(sum(rewards), abs=1e-6)
         assert e.score == pytest.approx(max(coverage), abs=1e-6)  # scored by the coverage, as before
+        assert e.max_reward == pytest.approx(max(rewards), abs=1e-6)  # the reward's, as in the AWP rows
     # the run tells the two apart: some episode's coverage does not sum to its reward
     assert any(abs(sum(c for _, c in log) - sum(r for r, _ in log)) > 1e-3 for log in logs.values())
 

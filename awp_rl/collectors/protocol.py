@@ -52,6 +52,8 @@ class TrialRecord:
         discrepancy: mean latent discrepancy of the trial's measured transitions (``None``: none measured).
         transitions: transitions completed in the trial; updates / skips: adapter updates applied / skipped.
         wall_time_s: seconds (env, planning, adaptation).
+        max_reward: the largest step reward (``None`` in files written before it was recorded; the
+            same as ``score`` unless the score reads another entry, e.g. the contact task's coverage).
     """
 
     trial: int
@@ -67,6 +69,7 @@ class TrialRecord:
     updates: int
     skips: int
     wall_time_s: float
+    max_reward: float | None = None
 
 
 def _mean(values: Sequence[float]) -> float | None:
@@ -153,7 +156,7 @@ def _run_trial(env: EnvBase, actor, hook: AdaOLHook, n_action_steps: int, max_st
     td = env.reset()
     chunk: list[TensorDictBase] = []
     # success, like the score, is read from the steps taken (as evaluate_policy does), not from the reset
-    score, total, success, steps = -math.inf, 0.0, False, 0
+    score, best, total, success, steps = -math.inf, -math.inf, 0.0, False, 0
     start = len(hook.history)
     for _ in range(max_steps):
         td = actor(td)
@@ -163,7 +166,7 @@ def _run_trial(env: EnvBase, actor, hook: AdaOLHook, n_action_steps: int, max_st
         steps += 1
         reward = float(td.get(("next", reward_key)).sum())
         value = reward if score_key is None else float(td.get(("next", score_key)).float().max())
-        score, total = max(score, value), total + reward
+        score, best, total = max(score, value), max(best, reward), total + reward
         success = success or bool(td.get(("next", success_key)).any())
         chunk.append(td.copy())
         done = bool(td.get(("next", "done")).any())
@@ -177,7 +180,8 @@ def _run_trial(env: EnvBase, actor, hook: AdaOLHook, n_action_steps: int, max_st
         hook.observe(torch.stack(chunk))
     hook.end_episode()
     records = hook.history[start:]
-    return {"score": score if steps else 0.0, "success": success, "steps": steps, "total_reward": total,
+    return {"score": score if steps else 0.0, "max_reward": best if steps else 0.0, "success": success, "steps": steps,
+            "total_reward": total,
             "discrepancy": _mean([r.get("discrepancy") for r in records]), "transitions": len(records),
             "updates": sum(r["updates"] for r in records), "skips": sum(r["skips"] for r in records)}
 

@@ -64,6 +64,32 @@ class TestSpecs:
         with pytest.raises(ValueError, match="unknown shift"):
             make_pusht_env(shift="fog")
 
+    def test_repeated_obs_keys_bad_seeds_and_render_layers_kw(self):
+        """A repeated obs key stacked its frame history twice; numpy seeds crashed in gymnasium at the
+        next reset; ``render_layers=True`` passed through ``**kw`` collided with the shifts' own."""
+        with pytest.raises(ValueError, match="without repeats"):
+            make_pusht_env(obs_keys=("state", "state"), history=2)
+        env = make_pusht_env(image_size=16)
+        env.set_seed(np.int64(3))
+        first = env.reset()["state"]
+        env.set_seed(3)
+        assert torch.equal(env.reset()["state"], first)
+        for bad in (-1, 2.5, True):
+            with pytest.raises(ValueError, match="non-negative int"):
+                env.set_seed(bad)
+        assert "pixels_layers" in make_pusht_env(image_size=16, render_layers=True).reset().keys()
+
+    def test_out_of_range_actions_are_clipped_to_the_spec(self):
+        """gym-pusht takes any target: one outside [0, 512] drove the agent through the walls (and far
+        ones broke the renderer); the env clips to the action spec's bounds."""
+        wild, clipped = make_pusht_env(image_size=16, seed=0), make_pusht_env(image_size=16, seed=0)
+        a, b = wild.reset(), clipped.reset()
+        for _ in range(5):
+            a = wild.step(a.set("action", torch.tensor([1e6, -300.0])))["next"]
+            b = clipped.step(b.set("action", torch.tensor([512.0, 0.0])))["next"]
+        assert torch.equal(a["state"], b["state"]) and torch.equal(a["pixels"], b["pixels"])
+        assert ((a["state"] >= 0) & (a["state"] <= 512)).all()
+
     def test_non_finite_action_raises(self):
         env = make_pusht_env(image_size=16, seed=0)
         td = env.reset()
@@ -164,6 +190,18 @@ class TestSeeding:
         a = make_pusht_env(image_size=SIZE, seed=1).reset()
         b = make_pusht_env(image_size=SIZE, seed=2).reset()
         assert not torch.equal(a["pixels"], b["pixels"])
+
+    def test_reset_seed_argument_seeds_like_set_seed(self):
+        """``env.reset(seed=s)`` (as in gym and torchrl's GymEnv) seeds the episode — it was ignored —
+        shifts included; an unknown reset argument is refused."""
+        env = make_pusht_env(image_size=SIZE, shift="texture")
+        first = env.reset(seed=3)
+        again = env.reset(seed=3)
+        assert torch.equal(first["pixels"], again["pixels"]) and torch.equal(first["state"], again["state"])
+        ref = make_pusht_env(image_size=SIZE, shift="texture", seed=3).reset()
+        assert torch.equal(first["pixels"], ref["pixels"])
+        with pytest.raises(TypeError, match="unexpected arguments"):
+            env.reset(sed=3)
 
     def test_set_seed_restarts_the_episode_stream(self):
         env = make_pusht_env(image_size=SIZE, seed=3)

@@ -271,8 +271,8 @@ class PushTEnv(EnvBase):
         if block_angle not in BLOCK_ANGLES:
             raise ValueError(f"block_angle must be one of {BLOCK_ANGLES}, got {block_angle!r}")
         unknown = set(obs_keys) - set(OBS_KEYS)
-        if unknown or not obs_keys:
-            raise ValueError(f"obs_keys must be a non-empty subset of {OBS_KEYS}, got {obs_keys}")
+        if unknown or not obs_keys or len(set(obs_keys)) != len(obs_keys):
+            raise ValueError(f"obs_keys must be a non-empty subset of {OBS_KEYS} without repeats, got {obs_keys}")
         if int(image_size) < 8:
             raise ValueError(f"image_size must be an int >= 8, got {image_size!r}")
         if render_layers and "pixels" not in obs_keys:
@@ -326,6 +326,10 @@ class PushTEnv(EnvBase):
         )
 
     def _set_seed(self, seed: int | None) -> None:
+        if seed is not None:
+            if isinstance(seed, bool) or int(seed) != seed or int(seed) < 0:
+                raise ValueError(f"PushT seed must be a non-negative int, got {seed!r}")
+            seed = int(seed)  # numpy ints: gymnasium takes Python ints only
         self.seed = seed
         self.seed_calls += 1
         self._pending_seed = seed
@@ -352,9 +356,14 @@ class PushTEnv(EnvBase):
             out["block_pose"] = torch.tensor((*block.position, *angle), dtype=torch.float32, device=dev)
         return out
 
-    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
+    def _reset(self, tensordict: TensorDictBase | None = None, seed: int | None = None, options: dict | None = None,
+               **kwargs) -> TensorDictBase:
+        if kwargs:
+            raise TypeError(f"PushT reset: unexpected arguments {sorted(kwargs)} (it takes seed and options)")
+        if seed is not None:  # reset(seed=s) as in gym and torchrl's GymEnv: the shifts follow it too
+            self.set_seed(seed)
         seed, self._pending_seed = self._pending_seed, None
-        obs, _ = self.gym_env.reset(seed=seed)
+        obs, _ = self.gym_env.reset(seed=seed, options=options)
         pixels = obs if "pixels" in self.obs_keys else None
         out = self._observation(pixels, block_coverage(self.gym_env))
         false = torch.zeros(1, dtype=torch.bool, device=self.device)
@@ -367,6 +376,9 @@ class PushTEnv(EnvBase):
             raise ValueError(f"PushT action must have shape (2,), got {tuple(action.shape)}")
         if not np.isfinite(action).all():  # pymunk would carry NaN into the state and the renderer
             raise ValueError(f"PushT action must be finite, got {action.tolist()}")
+        # the action spec's bounds (gym-pusht does not clip: a target outside the arena drives the agent
+        # through its walls, and far ones break the renderer)
+        action = np.clip(action, 0.0, WORKSPACE)
         obs, reward, terminated, _, info = self.gym_env.step(action)
         pixels = obs if "pixels" in self.obs_keys else None
         out = self._observation(pixels, float(info["coverage"]))
@@ -466,7 +478,7 @@ def make_pusht_env(
         raise ValueError(f"shift={shift!r} needs 'pixels' in obs_keys, got {obs_keys}")
     shifts = [make_shift(name, shift_strength) for name in names]  # seed=None: follow the env seed
     needs_layers = any(getattr(t, "needs_layers", False) for t in shifts)
-    base = PushTEnv(image_size=image_size, obs_keys=obs_keys, render_layers=needs_layers,
+    base = PushTEnv(image_size=image_size, obs_keys=obs_keys, render_layers=needs_layers or kw.pop("render_layers", False),
                     device=device, **kw)
     transforms: list[Transform] = list(shifts)
     if needs_layers:

@@ -571,7 +571,7 @@ def protocol_to_eval_result(protocol_result, wall_time_s: float | None = None, *
     trials; ``info`` keeps the per-trial records (``info["trials"]``, what
     :func:`awp_rl.results.plot_adaol_trials` reads) and the per-phase summary."""
     trials = list(protocol_result.trials)
-    episodes = [EpisodeRecord(seed=int(t.seed), max_reward=float(t.score if t.max_reward is None else t.max_reward),
+    episodes = [EpisodeRecord(seed=int(t.seed), max_reward=float(t.score if getattr(t, "max_reward", None) is None else t.max_reward),
                               success=bool(t.success), steps=int(t.steps),
                               total_reward=float(t.total_reward), score=float(t.score)) for t in trials]
     if wall_time_s is None:
@@ -594,7 +594,9 @@ def adaol_method(policy, name: str = "AWP(ol)", *, adapt_trials: int | None = No
         policy: the pre-trained :class:`~awp_rl.modules.AdaWorldPolicy`.
         name: row label.
         adapt_trials: adapting trials per domain.
-        copy_policy: adapt a copy (``False``: adapt ``policy`` in place; its LoRA state then changes).
+        copy_policy: adapt a copy (``False``: adapt ``policy`` in place; with ``hook_kwargs`` the
+            protocol gives it back as it was, adapters it added removed; with a ``hook`` passed in
+            it keeps the adapted state).
         **protocol_kwargs: passed to ``run_adaol_protocol`` (``hook_kwargs``, ``actor_seed`` ...).
     """
     if not _is_awp(policy):

@@ -174,7 +174,7 @@ def test_constructor_errors_are_named():
         AdaWorldPolicy(None, WorldModel(sizes.world_model))
     with pytest.raises(ValueError, match="at least one stream"):
         AdaWorldPolicy()
-    with pytest.raises(ValueError, match="num_steps must be >= 1, got 0"):
+    with pytest.raises(ValueError, match="num_steps must be an int >= 1, got 0"):
         AdaWorldPolicy(None, ActionExpert(sizes.action_expert), num_steps=0)
     with pytest.raises(ValueError, match="AWPKeys.views must name at least one camera key"):
         AWPKeys(views=())

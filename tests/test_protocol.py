@@ -187,3 +187,39 @@ def test_actions_are_clamped_to_the_spec_before_the_env_and_the_hook(monkeypatch
     expected = torch.tensor([1.0, -0.5])
     assert len(stepped) == 4 and all(torch.equal(a, expected) for a in stepped)
     assert torch.equal(torch.cat(seen), expected.expand(4, 2))
+
+
+def test_a_hook_built_from_hook_kwargs_gives_the_policy_back():
+    """With hook_kwargs the protocol builds its hook and gives the caller's policy back as it came:
+    the adapters it added removed (state dict and flags as before), or the policy's own adapters
+    put back; so a second call (a loop over domains) starts from the same policy and gives the
+    same records, ``lora=`` included."""
+    from awp_rl.modules.lora import add_lora, has_lora
+
+    factory = lambda s: make_square_env("B", seed=s, max_steps=16)  # noqa: E731
+    kwargs = dict(trials=2, adapt_trials=1, seeds=[3, 4], n_action_steps=8, max_steps=16)
+
+    def state(policy):
+        return ({k: v.clone() for k, v in policy.state_dict().items()},
+                {n: p.requires_grad for n, p in policy.named_parameters()})
+
+    def same(a, b):
+        return a[0].keys() == b[0].keys() and all(torch.equal(a[0][k], b[0][k]) for k in a[0]) and a[1] == b[1]
+
+    def strip(result):
+        return [dict(r, wall_time_s=None) for r in result.records]
+
+    bare = _square_policy()
+    with_adapters = _square_policy()
+    add_lora(with_adapters, rank=2, layers=1, seed=7)
+    with torch.no_grad():  # the caller's adapters, not the init's
+        for p in lora_parameters(with_adapters):
+            p.add_(0.01)
+    for policy, hook_kwargs in ((bare, dict(HOOK, lr=1e-2)), (with_adapters, {"lr": 1e-2})):
+        before = state(policy)
+        first = run_adaol_protocol(policy, factory, hook_kwargs=hook_kwargs, **kwargs)
+        assert first.trials[0].updates > 0
+        assert same(state(policy), before) and has_lora(policy) == (policy is with_adapters)
+        second = run_adaol_protocol(policy, factory, hook_kwargs=hook_kwargs, **kwargs)
+        assert strip(second) == strip(first) and second.info["counters"] == first.info["counters"]
+        assert same(state(policy), before)

@@ -34,6 +34,7 @@ from torchrl.envs.utils import step_mdp
 from awp_rl.collectors.actor import add_init_tracker, make_chunk_actor
 from awp_rl.collectors.adaol import AdaOLHook
 from awp_rl.evaluation import action_bounds
+from awp_rl.modules.lora import has_lora, remove_lora
 from awp_rl.modules.policy import AdaWorldPolicy
 
 __all__ = ["TrialRecord", "ProtocolResult", "run_adaol_protocol", "PHASES"]
@@ -186,6 +187,17 @@ def _run_trial(env: EnvBase, actor, hook: AdaOLHook, n_action_steps: int, max_st
             "updates": sum(r["updates"] for r in records), "skips": sum(r["skips"] for r in records)}
 
 
+def _release(hook: AdaOLHook, policy: AdaWorldPolicy, added: bool) -> None:
+    """Give back the caller's policy as it was before a hook built by :func:`run_adaol_protocol` adapted it."""
+    try:
+        hook.close()  # again: after a failed close the worker thread may still be up (its job is done)
+    finally:
+        if added:
+            remove_lora(policy)  # the adapters this hook added: the pre-trained policy back, bit for bit
+        else:
+            hook.reset()  # the caller's adapters, as they were when the hook was built
+
+
 def run_adaol_protocol(policy: AdaWorldPolicy, env_factory: Callable[[int], EnvBase], *, trials: int = 30,
                        adapt_trials: int = 15, seeds: Iterable[int] | None = None, n_action_steps: int,
                        max_steps: int = 300, hook: AdaOLHook | None = None, hook_kwargs: dict | None = None,
@@ -195,14 +207,19 @@ def run_adaol_protocol(policy: AdaWorldPolicy, env_factory: Callable[[int], EnvB
     """Run the adapt-then-frozen protocol on one task × domain.
 
     Args:
-        policy: the pre-trained policy (LoRA adapters are added by the hook if absent).
+        policy: the pre-trained policy (LoRA adapters are added by the hook if absent; by a hook
+            built from ``hook_kwargs``, for the run only).
         env_factory: ``seed -> env`` (a TorchRL env with ``reward`` and ``is_success``, e.g.
             ``lambda s: make_pusht_env(history=T_c, shift="texture", seed=s)``); an InitTracker is added.
         trials: number of trials (paper: 30); adapt_trials: the first ones adapt online (paper: 15).
         seeds: one env seed per trial (default ``0 .. trials-1``; keep them apart from demo seeds).
         n_action_steps: actions executed per plan.
         max_steps: step limit per trial.
-        hook / hook_kwargs: an :class:`AdaOLHook` to use, or keyword arguments to build one.
+        hook / hook_kwargs: an :class:`AdaOLHook` to use, or keyword arguments to build one. A hook
+            built here is closed after the run and the policy given back as it came: the adapters it
+            added are removed (the policy had none), or the policy's own adapters are put back (so
+            a second call starts from the same pre-trained policy). A given ``hook`` is left as the
+            run leaves it (closed; its adapters adapted), as are the policy's adapters.
         num_steps: Euler steps per plan (``None``: the policy's).
         actor_seed: seeds the planner's noise (trial ``i`` uses ``actor_seed + i``).
         reward_key, success_key: env keys of the reward and the success flag.
@@ -230,41 +247,47 @@ def run_adaol_protocol(policy: AdaWorldPolicy, env_factory: Callable[[int], EnvB
         raise ValueError(f"run_adaol_protocol: {len(seeds)} seeds for {trials} trials")
     if int(max_steps) < 1:
         raise ValueError(f"run_adaol_protocol: max_steps must be >= 1, got {max_steps!r}")
-    if hook is None:
+    owned = hook is None
+    if owned:  # built here: the caller's policy is given back as it came (see hook_kwargs above)
+        added = not has_lora(policy)
         hook = AdaOLHook(policy, **(hook_kwargs or {}))
     elif hook_kwargs:
         raise ValueError("run_adaol_protocol: pass either hook or hook_kwargs")
     elif hook.policy is not policy:
         raise ValueError("run_adaol_protocol: the hook adapts another policy")
-    hook.reset()  # the pre-trained weights, bit for bit
-    result = ProtocolResult([], info={"trials": trials, "adapt_trials": adapt_trials, "n_action_steps": n_action_steps,
-                                      "max_steps": int(max_steps), "lr": hook.lr,
-                                      "updates_per_sample": hook.updates_per_sample, **info})
-    was_training = policy.training
-    policy.eval()
     try:
-        for i, seed in enumerate(seeds):
-            phase = "adapt" if i < adapt_trials else "frozen"
-            if phase == "frozen":
-                hook.freeze()
-            env = add_init_tracker(env_factory(seed))
-            actor = make_chunk_actor(policy, n_action_steps, num_steps=num_steps,
-                                     generator=torch.Generator().manual_seed(int(actor_seed) + i))
-            t0 = time.perf_counter()
-            try:
-                out = _run_trial(env, actor, hook, n_action_steps, int(max_steps), reward_key, success_key,
-                                 score_key)
-            finally:
-                env.close()
-            record = TrialRecord(trial=i + 1, seed=seed, phase=phase, adapt=phase == "adapt",
-                                 wall_time_s=time.perf_counter() - t0, **out)
-            result.trials.append(record)
-            if progress is not None:
-                progress(record)
-    finally:
+        hook.reset()  # the pre-trained weights, bit for bit
+        result = ProtocolResult([], info={"trials": trials, "adapt_trials": adapt_trials,
+                                          "n_action_steps": n_action_steps, "max_steps": int(max_steps), "lr": hook.lr,
+                                          "updates_per_sample": hook.updates_per_sample, **info})
+        was_training = policy.training
+        policy.eval()
         try:
-            hook.close()  # background mode: nothing left in flight, the worker thread stopped
+            for i, seed in enumerate(seeds):
+                phase = "adapt" if i < adapt_trials else "frozen"
+                if phase == "frozen":
+                    hook.freeze()
+                env = add_init_tracker(env_factory(seed))
+                actor = make_chunk_actor(policy, n_action_steps, num_steps=num_steps,
+                                         generator=torch.Generator().manual_seed(int(actor_seed) + i))
+                t0 = time.perf_counter()
+                try:
+                    out = _run_trial(env, actor, hook, n_action_steps, int(max_steps), reward_key, success_key,
+                                     score_key)
+                finally:
+                    env.close()
+                record = TrialRecord(trial=i + 1, seed=seed, phase=phase, adapt=phase == "adapt",
+                                     wall_time_s=time.perf_counter() - t0, **out)
+                result.trials.append(record)
+                if progress is not None:
+                    progress(record)
         finally:
-            policy.train(was_training)
-    result.info["counters"] = dict(hook.counters)
+            try:
+                hook.close()  # background mode: nothing left in flight, the worker thread stopped
+            finally:
+                policy.train(was_training)
+        result.info["counters"] = dict(hook.counters)
+    finally:
+        if owned:
+            _release(hook, policy, added)
     return result

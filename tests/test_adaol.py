@@ -770,3 +770,154 @@ def test_hook_observes_a_batch_of_envs_like_each_env_in_turn():
     assert {k: stats[k] for k in COUNTERS} == {k: ref[k] for k in COUNTERS}
     assert batched.history == in_turn.history
     assert all(torch.equal(a, b) for a, b in zip(batched.params, in_turn.params))
+
+
+def test_background_observe_stores_the_batch_when_the_previous_work_failed():
+    """A failed update: the synchronous observe(k) stores batch k, then raises; the background hook
+    raises at observe(k + 1) (where it waits for batch k's work) and stores batch k + 1 all the
+    same, once the worker is done: both modes keep every chunk."""
+    roll = _stream(seeds=(200,), steps=48)[0]
+    chunks = [roll[i:i + 8] for i in range(0, 48, 8)]
+    adapters = []
+    for background in (False, True):
+        hook = _hook(_square_policy(), background=background)
+        calls, update = [0], hook._update
+
+        def flaky(window, calls=calls, update=update):
+            calls[0] += 1
+            if calls[0] == 3:
+                raise RuntimeError("boom")
+            return update(window)
+
+        hook._update = flaky
+        steps, raised = [], 0
+        for chunk in chunks:  # a control loop that logs the error and keeps the robot going
+            try:
+                hook.observe(chunk)
+            except RuntimeError:
+                raised += 1
+            steps.append(hook.buffer.steps)
+        hook.close()
+        assert raised == 1 and steps == [8, 16, 24, 32, 40, 48], (background, steps)
+        adapters.append([p.detach().clone() for p in lora_parameters(hook.policy)])
+    assert all(torch.equal(a, b) for a, b in zip(*adapters))  # the same updates, the same adapters
+
+
+def test_background_refuses_active_dropout_in_train_mode():
+    """LoRA dropout in train mode draws the process-global RNG from the worker thread (the adapters
+    would depend on the timing): a background observe refuses it before storing anything; in eval
+    mode (as run_adaol_protocol acts) it runs."""
+    policy = _square_policy()
+    hook = _hook(policy, lora={"rank": 4, "layers": 2, "dropout": 0.3}, background=True)
+    policy.train()
+    roll = _stream(seeds=(200,))[0]
+    with pytest.raises(ValueError, match="dropout"):
+        hook.observe(roll)
+    assert hook.buffer.steps == 0 and hook.counters["samples"] == 0
+    policy.eval()
+    hook.observe(roll)
+    hook.close()
+    assert hook.counters["updates"] > 0
+
+
+def test_stochastic_restore_comes_before_the_norm_bound():
+    """After an update every adapter is within its bound, also when a stochastic restore moved it."""
+    torch.manual_seed(0)
+    policy = _square_policy()
+    hook = _hook(policy, max_relative_norm=0.02, outlier_k=1e9, restore_prob=0.5)
+    with torch.no_grad():  # reachable by adaptation: A drifted far from its init, B at the bound
+        for a, b, _, _ in hook._bounds:
+            a.mul_(-0.05)
+            b.copy_(torch.randn_like(b))
+    hook._bound()
+    hook.update(_probe(1)[:1])
+    assert hook.counters["restores"] == 1 and hook.counters["updates"] == 1
+    ratios = [s * float((b @ a).detach().norm()) / bound for a, b, s, bound in hook._bounds]
+    assert max(ratios) <= 1 + 1e-5, max(ratios)
+
+
+@pytest.mark.parametrize("bad", [{"outlier_window": 3, "outlier_warmup": 4}, {"discrepancy_steps": 0},
+                                 {"discrepancy_steps": -1}, {"discrepancy_steps": 2.5}])
+def test_hook_refuses_an_off_outlier_rule_and_bad_discrepancy_steps(bad):
+    """outlier_warmup > outlier_window would switch the outlier rule off silently; discrepancy_steps
+    is None or an int >= 1; both refused at construction, the policy left without adapters."""
+    from awp_rl.modules.lora import has_lora
+
+    policy = _square_policy()
+    with pytest.raises(ValueError, match="outlier_warmup|discrepancy_steps"):
+        _hook(policy, **bad)
+    assert not has_lora(policy)
+    assert _hook(policy, discrepancy_steps=1, outlier_window=4, outlier_warmup=4).discrepancy_steps == 1
+
+
+def test_load_state_dict_keeps_the_hooks_lr():
+    """The saved optimiser's moments come back, its lr does not: the hook's lr wins (also after reset)."""
+    policy = _square_policy()
+    hook = _hook(policy, lr=1e-3)
+    hook.observe(_stream(seeds=(9,))[0])
+    state = copy.deepcopy(hook.state_dict())
+    other = _hook(_square_policy(), lr=1e-5)
+    other.load_state_dict(copy.deepcopy(state))
+    assert [g["lr"] for g in other.optimizer.param_groups] == [1e-5]
+    assert other.optimizer.state_dict()["state"][0]["step"] == hook.optimizer.state_dict()["state"][0]["step"]
+    other.reset()
+    assert [g["lr"] for g in other.optimizer.param_groups] == [1e-5]
+    assert state["optimizer_name"] == "adam"
+
+
+def test_load_state_dict_checks_everything_before_setting_anything():
+    """Another optimiser kind, pre-trained adapters of another count or shape: refused, the hook unchanged."""
+    policy = _square_policy()
+    hook = _hook(policy, lr=1e-3)
+    hook.observe(_stream(seeds=(9,))[0])
+    state = copy.deepcopy(hook.state_dict())
+    old = dict(state)
+    old.pop("optimizer_name", None)  # a state saved before the name was: told apart by its groups
+    bad_shape = dict(state, pretrained=[t[:1] for t in state["pretrained"]])
+    bad_count = dict(state, pretrained=state["pretrained"][:3])
+    cases = [("sgd", state, "optimiser"), ("sgd", old, "optimiser"), ("adam", bad_shape, "pretrained"),
+             ("adam", bad_count, "pretrained")]
+    for optimizer, bad, match in cases:
+        kwargs = {"momentum": 0.9} if optimizer == "sgd" else None
+        target = _hook(_square_policy(), optimizer=optimizer, optimizer_kwargs=kwargs)
+        before = ([p.detach().clone() for p in target.params], [p.clone() for p in target._pretrained],
+                  copy.deepcopy(target.optimizer.state_dict()), dict(target.counters))
+        with pytest.raises(ValueError, match=match):
+            target.load_state_dict(copy.deepcopy(bad))
+        assert all(torch.equal(a, b) for a, b in zip(before[0], target.params))
+        assert all(torch.equal(a, b) for a, b in zip(before[1], target._pretrained))
+        assert target.optimizer.state_dict() == before[2] and target.counters == before[3]
+        assert type(target.optimizer).__name__.lower() == optimizer
+
+
+def test_register_refuses_a_trainer_with_optim_steps_per_batch():
+    """The hook decides how many updates a batch gets: a Trainer with optim_steps_per_batch is refused."""
+    from torchrl.collectors import Collector
+    from torchrl.trainers import Trainer
+
+    policy = _square_policy()
+    hook = _hook(policy, buffer={})
+    collector = Collector(make_square_env(seed=1, max_steps=100), make_chunk_actor(policy, n_action_steps=8),
+                          frames_per_batch=8, total_frames=32, auto_register_policy_transforms=False)
+    trainer = Trainer(collector=collector, total_frames=32, frame_skip=1, optim_steps_per_batch=1,
+                      loss_module=hook.loss, optimization_stepper=hook.stepper, progress_bar=False)
+    with pytest.raises(ValueError, match="optim_steps_per_batch=None"):
+        hook.register(trainer)
+    collector.shutdown()
+
+
+def test_update_on_a_frozen_hook_takes_no_step():
+    """A direct update() (a custom stepper's) on a frozen hook returns the loss, changes nothing."""
+    policy = _square_policy()
+    hook = _hook(policy)
+    window = _probe(1)[:1]
+    hook.update(window)
+    hook.freeze()
+    before = [p.detach().clone() for p in hook.params]
+    counters, losses = dict(hook.counters), list(hook._losses)
+    out = hook.update(window)
+    assert float(out["updated"]) == 0.0 and torch.isfinite(out["loss_world_model"])
+    assert all(torch.equal(a, b) for a, b in zip(before, hook.params))
+    assert hook.counters == counters and list(hook._losses) == losses
+    hook.unfreeze()
+    assert float(hook.update(window)["updated"]) == 1.0

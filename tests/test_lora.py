@@ -319,3 +319,18 @@ class TestFailedAdd:
         assert has_lora(policy) and names == lora_spec(policy).modules and len(names) > 0
         remove_lora(policy)
         _assert_unchanged(policy, snapshot)
+
+
+def test_load_adapters_into_a_bare_policy_leaves_the_global_rng_alone(tmp_path):
+    """load_adapters injects the adapters of a policy without any with a fixed seed: their init is
+    overwritten by the loaded weights, and must not draw (shift) the global RNG."""
+    policy = _make_policy()
+    add_lora(policy, rank=4, layers=1, seed=0)
+    _perturb_lora(policy)
+    path = save_adapters(policy, tmp_path / "a.pt")
+    fresh = _make_policy()
+    torch.manual_seed(123)
+    state = torch.random.get_rng_state()
+    load_adapters(fresh, path)
+    assert torch.equal(torch.random.get_rng_state(), state)
+    assert all(torch.equal(p, q) for p, q in zip(lora_parameters(fresh), lora_parameters(policy)))

@@ -32,10 +32,14 @@ executes the next chunk with the acting policy; at the next :meth:`~AdaOLHook.ob
 waits for that work and copies the shadow's adapters into the acting policy. The learner runs the
 same sequence of measurements and updates as the synchronous hook; the acting policy lags it by
 exactly one chunk (chunk k+1 is planned with the adapters updated on the transitions completed up
-to chunk k−1), whatever the timing, so runs stay reproducible. With one torch thread per Python
-thread and a spare core, the adaptation then costs the control loop only the time by which it
-exceeds one chunk of planning and execution; on this project's 2-vCPU machine two busy threads
-overlap only 1.3-1.5x (measured in ``benchmarks/bench_adaol_overhead.py``)::
+to chunk k−1), whatever the timing, so runs stay reproducible, provided the worker draws no random
+numbers but from the hook's own generator: LoRA dropout (peft's ``nn.Dropout``) draws the
+process-global RNG, which the control thread draws too, so :meth:`~AdaOLHook.observe` refuses to
+start background work while a dropout module of the policy is active (dropout > 0 in train mode;
+in eval mode, as :func:`~awp_rl.collectors.protocol.run_adaol_protocol` acts, it is off). With
+one torch thread per Python thread and a spare core, the adaptation then costs the control loop
+only the time by which it exceeds one chunk of planning and execution; on this project's 2-vCPU
+machine two busy threads overlap only 1.3-1.5x (measured in ``benchmarks/bench_adaol_overhead.py``)::
 
     control thread:  plan k+1 ─ execute k+1 ─ observe(k+1): wait ▸ publish ▸ submit ─ plan k+2 ...
     worker thread:   measure + update on chunk k ────┘                      └─ measure + update on k+1
@@ -112,6 +116,8 @@ class AdaOLHook(TrainerHookBase):
         background: adapt a shadow of the policy in a worker thread, overlapped with the next chunk
             (see the module docstring): :meth:`observe` returns at once and the acting policy gets the
             new adapters one chunk later. ``False`` (default): the paper's order, adapt then plan.
+            :meth:`observe` refuses a policy in train mode with active dropout (LoRA ``dropout`` > 0):
+            the worker's dropout masks would come from the global RNG and depend on thread timing.
 
     Example:
         >>> import torch
@@ -143,6 +149,7 @@ class AdaOLHook(TrainerHookBase):
                   ("log_interval", int(log_interval) == log_interval >= 0), ("outlier_k", outlier_k > 0),
                   ("outlier_window", int(outlier_window) == outlier_window >= 2),
                   ("outlier_warmup", int(outlier_warmup) == outlier_warmup >= 1),
+                  ("discrepancy_steps", discrepancy_steps is None or int(discrepancy_steps) == discrepancy_steps >= 1),
                   ("restore_prob", 0.0 <= restore_prob <= 1.0),
                   ("max_relative_norm", max_relative_norm is None or max_relative_norm > 0),
                   ("max_grad_norm", max_grad_norm is None or max_grad_norm > 0),
@@ -150,6 +157,9 @@ class AdaOLHook(TrainerHookBase):
         for name, ok in checks:
             if not ok:
                 raise ValueError(f"AdaOLHook: invalid {name}={locals()[name]!r}")
+        if outlier_warmup > outlier_window:  # the window would never hold `warmup` losses: the rule would be off
+            raise ValueError(f"AdaOLHook: outlier_warmup={outlier_warmup!r} exceeds outlier_window={outlier_window!r} "
+                             "(the outlier rule would never apply)")
         self.policy = policy
         self.seed = int(seed)
         added = not has_lora(policy)
@@ -167,7 +177,7 @@ class AdaOLHook(TrainerHookBase):
             self.lr = float(lr)
             self.updates_per_sample = int(updates_per_sample)
             self.log_interval = int(log_interval)
-            self.discrepancy_steps = discrepancy_steps
+            self.discrepancy_steps = None if discrepancy_steps is None else int(discrepancy_steps)
             self.max_grad_norm = max_grad_norm
             self.outlier_k, self.outlier_warmup = float(outlier_k), int(outlier_warmup)
             self.outlier_window = int(outlier_window)
@@ -220,7 +230,11 @@ class AdaOLHook(TrainerHookBase):
 
     # -- phases -----------------------------------------------------------------------------------
     def freeze(self) -> None:
-        """Stop updating (the frozen phase); transitions are still recorded and measured."""
+        """Stop updating (the frozen phase); transitions are still recorded and measured.
+
+        A frozen hook queues no updates; a direct :meth:`update` (or a custom stepper's call) computes
+        and returns the loss but takes no optimiser step (``updated`` 0) and leaves the adapters, the
+        optimiser, the counters and the outlier history as they are."""
         self.wait()
         self.frozen = True
 
@@ -362,10 +376,22 @@ class AdaOLHook(TrainerHookBase):
         """One safe gradient step on the LoRA parameters with the mode-II loss of ``window``.
 
         The loss and its backward run with gradients enabled, also when called inside the caller's
-        ``torch.no_grad()`` (an env loop's); inference mode is refused (see :meth:`observe`)."""
+        ``torch.no_grad()`` (an env loop's); inference mode is refused (see :meth:`observe`).
+
+        On a frozen hook (see :meth:`freeze`) the loss is computed and returned, but no step is taken."""
         _refuse_inference_mode("AdaOLHook.update")
+        if self.frozen:
+            return self._frozen_loss(window)
         with torch.enable_grad():  # a no_grad() env loop around observe() used to crash in backward()
             return self._update(window)
+
+    @torch.no_grad()
+    def _frozen_loss(self, window: TensorDictBase) -> TensorDictBase:
+        losses = self.loss(window)
+        return TensorDict({
+            "loss_world_model": losses["loss_world_model"].detach(), "loss_force": losses["loss_force"].detach(),
+            "grad_norm": torch.tensor(float("nan")), "updated": torch.tensor(0.0),
+        }, batch_size=[])
 
     def _update(self, window: TensorDictBase) -> TensorDictBase:
         losses = self.loss(window)
@@ -397,9 +423,9 @@ class AdaOLHook(TrainerHookBase):
                             p.copy_(b)
                     self.optimizer = self._make_optimizer()
                     status = "reverted"
-                else:
-                    self._bound()
+                else:  # restore first: a restored element must not take an adapter past the bound
                     self._restore()
+                    self._bound()
             self.optimizer.zero_grad(set_to_none=True)
         self.counters["updates" if status == "updated" else status] += 1
         record = self._batch_records[-1] if self._batch_records else None
@@ -451,7 +477,18 @@ class AdaOLHook(TrainerHookBase):
             self.ingest(batch)
             self._drain()
             return self.log_batch(batch)
-        self.wait()
+        self._refuse_active_dropout()
+        job = self._job
+        try:
+            self.wait()
+        except BaseException:
+            # the previous batch's work failed: store this batch all the same, as the synchronous hook
+            # stores its batch before its updates raise, and give the acting policy the updates made
+            # before the error, as the synchronous hook's policy has them (once the worker is done)
+            if job is None or job.done():
+                self._publish()
+                self.ingest(batch)
+            raise
         stats = self.log_batch(batch)
         self.ingest(batch)  # also syncs the learner's train/eval mode
         if self._queue:
@@ -459,6 +496,17 @@ class AdaOLHook(TrainerHookBase):
                 self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="adaol")
             self._job = self._executor.submit(self._drain)
         return stats
+
+    def _refuse_active_dropout(self) -> None:
+        # the worker would draw dropout masks from the process-global RNG, concurrently with the
+        # control thread: the adapters would depend on the thread timing
+        active = [name for name, m in self.policy.named_modules()
+                  if isinstance(m, torch.nn.modules.dropout._DropoutNd) and m.p > 0 and m.training]
+        if active:
+            raise ValueError(f"AdaOLHook(background=True): the policy is in train mode with active dropout "
+                             f"({active[0]!r}{' ...' if len(active) > 1 else ''}, e.g. LoRA dropout > 0), whose masks "
+                             "the worker thread would draw from the process-global RNG: not reproducible. Put the "
+                             "policy in eval mode (as run_adaol_protocol does), use LoRA dropout=0, or background=False")
 
     def log_batch(self, batch: TensorDictBase | None = None) -> dict[str, Any]:
         """``post_steps_log`` stage: counters and this batch's mean discrepancy (``adaol/...`` keys for a Trainer)."""
@@ -477,7 +525,7 @@ class AdaOLHook(TrainerHookBase):
 
     # -- torchrl Trainer ------------------------------------------------------------------------------
     def register(self, trainer: Trainer, name: str = "adaol") -> None:
-        if trainer.optimization_stepper is not self.stepper:
+        if trainer.optimization_stepper is not self.stepper or trainer.optim_steps_per_batch is not None:
             raise ValueError("AdaOLHook.register: build the Trainer with optimization_stepper=hook.stepper and "
                              "optim_steps_per_batch=None (see make_adaol_trainer)")
         trainer.register_op("batch_process", self.ingest)
@@ -486,12 +534,14 @@ class AdaOLHook(TrainerHookBase):
         trainer.register_module(name, self)
 
     def state_dict(self) -> dict[str, Any]:
-        """Adapters, pre-trained adapters, optimiser, counters, record count and the outlier history (not the step buffer)."""
+        """Adapters, pre-trained adapters, optimiser (and its name), counters, record count and the
+        outlier history (not the step buffer)."""
         self.wait()
         return {
             "adapters": [p.detach().clone() for p in self.params],
             "pretrained": [p.clone() for p in self._pretrained],
             "optimizer": self.optimizer.state_dict(),
+            "optimizer_name": self._optimizer_name,
             "counters": dict(self.counters),
             "records": self.records,
             "losses": list(self._losses),
@@ -500,25 +550,57 @@ class AdaOLHook(TrainerHookBase):
         }
 
     def load_state_dict(self, state_dict: dict[str, Any]) -> None:
+        """Resume from :meth:`state_dict`; all or nothing: everything is checked before anything is set.
+
+        The adapters and pre-trained adapters must fit the policy's LoRA parameters (count and
+        shapes), the optimiser must be of the hook's kind (``optimizer_name``; older states without
+        it are told apart by their parameter groups). The optimiser's state (moments, step counts)
+        is restored, but its learning rate is the hook's ``lr``, not the saved one: a hook built
+        with another ``lr`` resumes at its own (as a Trainer resumed with another ``optim.lr``)."""
         self.wait()
-        adapters = state_dict["adapters"]
-        if len(adapters) != len(self.params) or any(a.shape != p.shape for a, p in zip(adapters, self.params)):
-            raise ValueError(f"AdaOLHook.load_state_dict: {len(adapters)} adapter tensors do not fit the policy's "
-                             f"{len(self.params)} LoRA parameters")
+        where = "AdaOLHook.load_state_dict"
+        n = len(self.params)
+        for key in ("adapters", "pretrained"):
+            given = state_dict[key]
+            wrong = [i for i, (a, p) in enumerate(zip(given, self.params))
+                     if not isinstance(a, torch.Tensor) or a.shape != p.shape]
+            if len(given) != n or wrong:
+                detail = (f"{len(given)} tensors for {n}" if len(given) != n else
+                          f"tensor {wrong[0]} of shape {tuple(getattr(given[wrong[0]], 'shape', ()))} for "
+                          f"{tuple(self.params[wrong[0]].shape)}")
+                raise ValueError(f"{where}: {key!r} do not fit the policy's {n} LoRA parameters ({detail})")
+        saved = state_dict.get("optimizer_name", _optimizer_kind(state_dict["optimizer"]))
+        if saved is not None and saved != self._optimizer_name:
+            raise ValueError(f"{where}: the state holds a {saved!r} optimiser, the hook uses {self._optimizer_name!r}")
+        optimizer = self._make_optimizer()
+        optimizer.load_state_dict(state_dict["optimizer"])  # raises on groups that do not fit, before any copy
+        for group in optimizer.param_groups:
+            group["lr"] = self.lr  # the hook's lr wins over the saved one
+        counters = {name: int(state_dict["counters"].get(name, 0)) for name in COUNTERS}
+        # older states have no record count: every transition counted was recorded, up to the queue
+        records = int(state_dict.get("records", counters["samples"]))
+        losses = deque((float(v) for v in state_dict["losses"]), maxlen=self.outlier_window)
+        frozen = bool(state_dict["frozen"])
+        torch.Generator().set_state(state_dict["generator"])  # a bad generator state raises here, before any copy
         with torch.no_grad():
-            for p, a in zip(self.params, adapters):
+            for p, a in zip(self.params, state_dict["adapters"]):
                 p.copy_(a)
             for p0, a in zip(self._pretrained, state_dict["pretrained"]):
                 p0.copy_(a)
-        self.optimizer = self._make_optimizer()
-        self.optimizer.load_state_dict(state_dict["optimizer"])
-        self.counters = {name: int(state_dict["counters"].get(name, 0)) for name in COUNTERS}
-        # older states have no record count: every transition counted was recorded, up to the queue
-        self.records = int(state_dict.get("records", self.counters["samples"]))
-        self._losses = deque(state_dict["losses"], maxlen=self.outlier_window)
-        self.frozen = bool(state_dict["frozen"])
+        self.optimizer = optimizer
+        self.counters, self.records, self._losses, self.frozen = counters, records, losses, frozen
         self.generator.set_state(state_dict["generator"])
         self._publish()
+
+
+def _optimizer_kind(state: dict[str, Any]) -> str | None:
+    """``"adam"`` / ``"sgd"`` from an optimiser state's parameter groups (states saved before the name was)."""
+    groups = state.get("param_groups") or [{}]
+    if "betas" in groups[0]:
+        return "adam"
+    if "momentum" in groups[0]:
+        return "sgd"
+    return None
 
 
 def _refuse_inference_mode(where: str) -> None:

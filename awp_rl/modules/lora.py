@@ -318,7 +318,8 @@ def save_adapters(policy: nn.Module, path: str | os.PathLike) -> Path:
 
 
 def load_adapters(policy: nn.Module, path: str | os.PathLike) -> list[str]:
-    """Load adapters saved by :func:`save_adapters`; injects them first if the policy has none.
+    """Load adapters saved by :func:`save_adapters`; injects them first if the policy has none
+    (with a fixed seed: the global RNG is left untouched).
 
     Returns the LoRA module names; raises if the saved spec or weights do not fit the policy's
     adapters, and then leaves the policy as it was (adapters injected by this call are removed)."""
@@ -331,9 +332,9 @@ def load_adapters(policy: nn.Module, path: str | os.PathLike) -> list[str]:
     if not isinstance(saved, dict) or "adapters" not in payload:
         raise ValueError(f"{path}: adapter file without a spec or adapters")
     added = not has_lora(policy)
-    if added:
+    if added:  # a fixed seed: the loaded weights overwrite the init, which must not draw the global RNG
         add_lora(policy, rank=saved["rank"], layers=saved["layers"], targets=tuple(saved["targets"]),
-                 alpha=saved["alpha"], dropout=saved["dropout"], streams=list(saved["streams"]))
+                 alpha=saved["alpha"], dropout=saved["dropout"], streams=list(saved["streams"]), seed=0)
     try:  # a failed load leaves the policy as it was: the adapters this call injected are removed
         mine = lora_spec(policy).public()
         for key in ("rank", "alpha", "layers", "modules"):

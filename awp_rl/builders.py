@@ -56,7 +56,7 @@ __all__ = [
     "make_normalizers", "make_sampler", "make_tokenizer", "make_policy", "make_loss", "make_optimizer",
     "make_scheduler", "ConstantThenLinear", "make_trainer", "make_trained_tokenizer", "make_domains", "eval_seeds",
     "make_diffusion_baseline", "make_methods", "run_evaluation", "write_report", "eval_partial_path", "output_dir",
-    "run_recipe",
+    "run_recipe", "run_request", "check_resume",
 ]
 
 TASKS = ("pusht", "contact")
@@ -477,6 +477,9 @@ def make_policy(cfg: Any, *, tokenizer=None, normalizers=None):
     wm_cfg = _stream(sizes.world_model, over.get("world_model"), "world_model")
     ae_cfg = _stream(sizes.action_expert, over.get("action_expert"), "action_expert")
     fp_cfg = _stream(sizes.force_predictor, over.get("force_predictor"), "force_predictor")
+    x0_prediction = tuple(_plain(_get(cfg, "model.x0_prediction", [])) or ())
+    if not with_wm:  # the recipes' default [world_model] names a stream model.with_world_model=false leaves out
+        x0_prediction = tuple(n for n in x0_prediction if n != "world_model")
     torch.manual_seed(int(_get(cfg, "seed", 0)))  # the same initial weights in every process
     return AdaWorldPolicy(
         WorldModel(wm_cfg) if with_wm else None,
@@ -489,7 +492,7 @@ def make_policy(cfg: Any, *, tokenizer=None, normalizers=None):
         normalizers=normalizers,
         keys=AWPKeys(views=dims["views"]),
         known_attends_known=bool(_get(cfg, "model.known_attends_known", False)),
-        x0_prediction=tuple(_plain(_get(cfg, "model.x0_prediction", [])) or ()),
+        x0_prediction=x0_prediction,
     )
 
 
@@ -499,6 +502,12 @@ def make_loss(cfg: Any, policy):
 
     cfg = as_config(cfg)
     kwargs = _plain(_get(cfg, "loss", {})) or {}
+    p_action = kwargs.get("p_action", 0.5)
+    if (isinstance(p_action, (int, float)) and p_action < 1
+            and not (policy.has("world_model") or policy.has("force"))):
+        raise ValueError(f"loss.p_action={p_action} trains mode II (imagination), but the policy has no world model "
+                         "(model.with_world_model=false) and no force predictor: set loss.p_action=1.0, "
+                         "or model.with_world_model=true")
     return AWPLoss(policy, **kwargs)
 
 
@@ -554,7 +563,9 @@ def make_scheduler(cfg: Any, optimizer, total_steps: int | None = None) -> torch
     """The paper's schedule: constant, then linear decay to ``optim.final_lr_fraction`` (1 %) over
     the last ``optim.decay_steps`` steps (an int, or a fraction of the steps when < 1; paper: <= 20k)."""
     cfg = as_config(cfg)
-    total = int(total_steps or _get(cfg, "train.steps", 1000))
+    total = int(total_steps if total_steps is not None else _get(cfg, "train.steps", 1000))
+    if total < 1:
+        raise ValueError(f"train.steps={total}: the schedule needs at least one training step (train.steps >= 1)")
     decay = float(_get(cfg, "optim.decay_steps", 0.5))
     decay_steps = int(round(decay * total)) if decay < 1 else int(min(decay, total))
     schedule = ConstantThenLinear(total, decay_steps, float(_get(cfg, "optim.final_lr_fraction", 0.01)))
@@ -586,9 +597,58 @@ def make_trainer(cfg: Any, policy, storage, *, dist_info=None, logger=None, loss
         log_every=int(_get(cfg, "train.log_every", 10)), checkpoint_every=int(_get(cfg, "train.checkpoint_every", 0)),
         checkpoint_dir=Path(_get(cfg, "output_dir", "outputs")) / "checkpoints", logger=logger,
         progress=bool(_get(cfg, "train.progress", True)), dist_info=dist_info,
-        checkpoint_extra={"recipe_config": OmegaConf.to_container(cfg, resolve=True)},
+        checkpoint_extra={"recipe_config": OmegaConf.to_container(cfg, resolve=True),
+                          "run_request": run_request(cfg)},
         compile=bool(_get(cfg, "train.compile", False)),
     )
+
+
+def run_request(cfg: Any) -> dict[str, Any]:
+    """What a recipe checkpoint is trained on, by config field: the dataset request (``data.path``
+    when given, ``data.n_episodes``, ``data.first_seed``, the env options of :func:`_env_kwargs`,
+    the expert's non-default settings) and ``seed``. :func:`make_trainer` records it in every
+    checkpoint; a ``resume=true`` run of another request is refused (:func:`check_resume`).
+
+    >>> run_request({"env": {"name": "pusht"}, "data": {"n_episodes": 2}})["data.n_episodes"]
+    2
+    """
+    from awp_rl.envs.pusht_expert import DEMO_SEED_OFFSET
+
+    cfg = as_config(cfg)
+    path = _get(cfg, "data.path", None)
+    request = {"env.name": _task(cfg), "data.path": None if path is None else str(Path(path).resolve()),
+               "data.n_episodes": int(_get(cfg, "data.n_episodes", 40)),
+               "data.first_seed": int(_get(cfg, "data.first_seed", DEMO_SEED_OFFSET)),
+               **{f"env.{k}": v for k, v in _env_kwargs(cfg).items()},
+               "expert": _expert_kwargs(cfg), "seed": int(_get(cfg, "seed", 0))}
+    return json.loads(json.dumps(request, default=str))
+
+
+def check_resume(cfg: Any, path: str | os.PathLike) -> None:
+    """Refuse to resume the checkpoint at ``path`` (when there is one) with ``cfg``: a ValueError
+    naming every field of :func:`run_request` that differs from the checkpoint's, or saying that the
+    checkpoint is past ``train.steps``. Checkpoints written before the request was recorded are
+    checked for the step only."""
+    from awp_rl.checkpoint import read_checkpoint
+
+    cfg = as_config(cfg)
+    path = Path(path)
+    if not path.is_file():
+        return
+    extra = read_checkpoint(path)["extra"]
+    saved = extra.get("run_request")
+    if saved is not None:
+        now = run_request(cfg)
+        diffs = [f"{k}: checkpoint {saved.get(k)!r}, this run {now.get(k)!r}"
+                 for k in sorted(set(saved) | set(now)) if saved.get(k) != now.get(k)]
+        if diffs:
+            raise ValueError(f"resume=true: {path} was trained with other data or seed ({'; '.join(diffs)}); resume "
+                             "with the checkpoint's settings, or train afresh (resume=false, which replaces the "
+                             "checkpoint) or in another output_dir")
+    steps, step = int(_get(cfg, "train.steps", 1000)), extra.get("step")
+    if step is not None and int(step) > steps:
+        raise ValueError(f"resume=true: the checkpoint at step {int(step)} ({path}) is past train.steps={steps}: "
+                         f"set train.steps >= {int(step)} (or train afresh with resume=false, or in another output_dir)")
 
 
 # ------------------------------------------------------------------------------------- evaluation
@@ -857,7 +917,7 @@ def run_recipe(cfg: Any) -> dict[str, Any]:
     import torch.distributed as dist
 
     from awp_rl.results import results_table
-    from awp_rl.training import init_distributed, make_logger
+    from awp_rl.training import LAST_CHECKPOINT, _truncate_csv_logs, init_distributed, make_logger
 
     cfg = as_config(cfg)
     t_start = time.perf_counter()
@@ -885,8 +945,17 @@ def run_recipe(cfg: Any) -> dict[str, Any]:
                          _get(cfg, "logger.dir", str(Path(_get(cfg, "output_dir", "outputs")) / "logs"))
                          ) if info.is_main else None
     trainer = make_trainer(cfg, policy, storage, dist_info=info, logger=logger)
-    if _get(cfg, "resume", False) and trainer.resume() and info.is_main:
-        print(f"[train] resumed from step {trainer.step}", flush=True)
+    last = Path(_get(cfg, "output_dir", "outputs")) / "checkpoints" / LAST_CHECKPOINT
+    if _get(cfg, "resume", False):
+        check_resume(cfg, last)  # another dataset / seed, or past train.steps: refused, named
+        if trainer.resume() and info.is_main:
+            print(f"[train] resumed from step {trainer.step}", flush=True)
+    elif info.is_main:
+        # a fresh run: the old run's checkpoint goes now, not at this run's first checkpoint (an
+        # interrupted fresh run resumed later would continue the old weights on this run's data)
+        last.unlink(missing_ok=True)
+    if info.is_main:  # a fresh run's loss curve starts empty; a resumed one keeps the rows up to its step
+        _truncate_csv_logs(logger, trainer.step)
     t = time.perf_counter()
     summary = trainer.train()
     timings["train_s"] = time.perf_counter() - t
@@ -895,7 +964,8 @@ def run_recipe(cfg: Any) -> dict[str, Any]:
         print(f"[train] {summary.steps} steps, final loss {summary.final_loss:.4f}, "
               f"{summary.samples_per_second:.0f} samples/s, {timings['train_s']:.0f}s", flush=True)
     elif info.is_main:
-        print(f"[train] the checkpoint is at step {summary.steps} = train.steps: nothing to train, evaluating", flush=True)
+        print(f"[train] the checkpoint is at step {summary.steps}, already train.steps={trainer.steps}: "
+              "nothing to train, evaluating", flush=True)
 
     result: dict[str, Any] = {}
     if info.is_main:

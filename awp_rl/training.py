@@ -288,7 +288,8 @@ class Trainer:
         return finite
 
     def train(self) -> TrainSummary:
-        """Run from the current step (0, or where :meth:`resume` left it) to ``steps``."""
+        """Run from the current step (0, or where :meth:`resume` left it) to ``steps``; then write
+        ``checkpoint_dir/last.pt`` if steps were trained here or there is no checkpoint yet."""
         start, t0 = self.step, time.perf_counter()
         self.policy.train()
         bar = tqdm(total=self.steps, initial=start, disable=not (self.progress and self.dist.is_main),
@@ -325,13 +326,24 @@ class Trainer:
                 if (self.checkpoint_every and self.checkpoint_dir is not None  # None: never written
                         and self.step % self.checkpoint_every == 0 and self.step < self.steps):
                     self.save()
-        if self.checkpoint_dir is not None:
+        if self.checkpoint_dir is not None and self._final_save_needed(start):
             self.save()
         seconds = time.perf_counter() - t0
         done = self.step - start
         return TrainSummary(steps=self.step, start_step=start, seconds=seconds,
                             samples_per_second=done * samples_per_step / max(seconds, 1e-9),
                             final_loss=last_loss, history=history)
+
+    def _final_save_needed(self, start: int) -> bool:
+        """The end of :meth:`train` writes ``last.pt`` when this call trained steps or there is none
+        yet: a call that trains nothing (a checkpoint already at ``steps``) leaves the checkpoint as
+        it is, not relabelled with this run's ``checkpoint_extra``. Under DDP rank 0 decides."""
+        need = self.step > start or not (self.checkpoint_dir / LAST_CHECKPOINT).is_file()
+        if self.dist.world_size > 1 and self.step == start:  # every rank must join save()'s gather, or none
+            flag = torch.tensor([1.0 if need else 0.0], device=self.dist.device)
+            dist.broadcast(flag, src=0)
+            need = bool(flag.item() > 0)
+        return need
 
     def _batch_size(self) -> int:
         return int(getattr(self.sampler, "batch_size", 1) or 1)

@@ -283,3 +283,31 @@ def test_results_are_named_after_the_run_and_captioned_with_the_libero_score(tmp
         md = (tmp_path / "results" / f"{stem}.md").read_text()
         assert "Score = mean over evaluation seeds of the per-episode maximum reward;" in md
         assert "PushT" not in md and "coverage" not in md
+
+
+def test_resume_refuses_a_checkpoint_of_another_dataset_and_a_fresh_run_replaces_it(tmp_path):
+    """train.resume=true (the default) with a shared output_dir used to resume dataset A's checkpoint
+    on dataset B (and relabel it B's): refused, naming data.path and the ways out; train.resume=false
+    trains afresh — the old checkpoint and CSV log rows go first — and a run that trains nothing
+    leaves the checkpoint as it is."""
+    from awp_rl.checkpoint import read_checkpoint
+
+    recipe = _recipe()
+    ds_a, ds_b = _write_fake_libero(tmp_path / "dsA"), _write_fake_libero(tmp_path / "dsB")
+    base = [f"output_dir={tmp_path / 'out'}", "eval.enabled=false", *TINY, "logger.backend=csv"]
+    last = tmp_path / "out" / "checkpoints" / "last.pt"
+    loss_csv = tmp_path / "out" / "logs" / "train" / "scalars" / "train" / "loss.csv"
+    recipe.main(_cfg(f"data.path={ds_a}", "train.steps=2", *base))
+    assert read_checkpoint(last)["extra"]["config"]["data"]["path"] == str(ds_a)
+    with pytest.raises(ValueError, match=r"data\.path: checkpoint .*dsA.*this run .*dsB.*output_dir.*train\.resume=false"):
+        recipe.main(_cfg(f"data.path={ds_b}", "train.steps=2", *base))
+    assert read_checkpoint(last)["extra"]["config"]["data"]["path"] == str(ds_a)  # untouched
+    with pytest.raises(ValueError, match=r"checkpoint at step 2 .*is past train\.steps=1"):
+        recipe.main(_cfg(f"data.path={ds_a}", "train.steps=1", *base))
+    before = last.read_bytes()
+    recipe.main(_cfg(f"data.path={ds_a}", "train.steps=2", "train.log_every=2", *base))  # nothing to train
+    assert last.read_bytes() == before
+    recipe.main(_cfg(f"data.path={ds_b}", "train.steps=1", "train.resume=false", *base))
+    extra = read_checkpoint(last)["extra"]
+    assert extra["step"] == 1 and extra["config"]["data"]["path"] == str(ds_b)
+    assert [int(r.split(",")[0]) for r in loss_csv.read_text().split()] == [1]  # not A's 1, 2 then 1

@@ -512,3 +512,71 @@ def test_table_refuses_rows_of_another_task(tmp_path):
         table.merge(tmp_path, "old", [("pusht_2", "AWP", "b"), ("contact_run", "AWP", "c")])
     rows, _ = table.merge(tmp_path, "pusht_run", [("pusht_2", "AWP", "b"), ("old", "AWP", "c"), ("older", "AWP", "d")])
     assert [r.method for r in rows] == ["AWP", "b", "c", "d"]
+
+
+def _pusht_cfg(tmp_path: Path, *overrides: str):
+    from hydra import compose, initialize_config_dir
+
+    with initialize_config_dir(config_dir=str(ROOT / "recipes" / "pusht"), version_base="1.3"):
+        return compose("config", overrides=["preset=smoke", f"output_dir={tmp_path / 'out'}",
+                                            f"results_dir={tmp_path / 'results'}", "num_threads=1",
+                                            "eval.adaol.enabled=false", "baselines.diffusion_actor.enabled=false",
+                                            "eval.random_baseline=false", "train.progress=false", *overrides])
+
+
+def test_a_fresh_run_clears_the_old_checkpoint_and_logs_before_training(tmp_path, monkeypatch):
+    """run_recipe with resume=false in a used output_dir: the old run's last.pt went only at the new
+    run's first checkpoint (an interrupted fresh run, resumed, continued the OLD weights on the new
+    demos) and its CSV log rows stayed (the new run's appended: steps 1 2 3 1 2 3)."""
+    from awp_rl import builders
+    from awp_rl.training import Trainer
+
+    last = tmp_path / "out" / "checkpoints" / "last.pt"
+    scalars = tmp_path / "out" / "logs" / "train" / "scalars" / "train"
+    last.parent.mkdir(parents=True)
+    last.write_bytes(b"the previous run's checkpoint")
+    scalars.mkdir(parents=True)
+    (scalars / "loss.csv").write_text("1,0.5\n2,0.4\n3,0.3\n")
+
+    class Interrupted(Exception):
+        pass
+
+    seen = {}
+
+    def interrupted_train(self):
+        seen["checkpoint"], seen["rows"] = last.exists(), (scalars / "loss.csv").read_text().split()
+        raise Interrupted
+
+    monkeypatch.setattr(Trainer, "train", interrupted_train)
+    with pytest.raises(Interrupted):
+        builders.run_recipe(_pusht_cfg(tmp_path))
+    assert seen == {"checkpoint": False, "rows": []}
+    assert not last.exists()
+
+
+def test_resume_refuses_another_seed_or_a_checkpoint_past_train_steps(tmp_path):
+    """resume=true is refused, naming the field, when the checkpoint was trained with another seed
+    (or dataset request: recorded in the checkpoint) or is past train.steps (it used to evaluate the
+    later-step model under train.steps=2); train.steps=0 names train.steps; a resumed run with
+    nothing to train leaves the checkpoint as it is (it used to rewrite it with its own config)."""
+    from awp_rl import builders
+    from awp_rl.checkpoint import read_checkpoint
+
+    builders.run_recipe(_pusht_cfg(tmp_path))
+    last = tmp_path / "out" / "checkpoints" / "last.pt"
+    assert read_checkpoint(last)["extra"]["step"] == 3
+    with pytest.raises(ValueError, match=r"checkpoint at step 3 .*is past train\.steps=2"):
+        builders.run_recipe(_pusht_cfg(tmp_path, "resume=true", "train.steps=2"))
+    with pytest.raises(ValueError, match=r"train\.steps=0"):
+        builders.run_recipe(_pusht_cfg(tmp_path, "resume=true", "train.steps=0"))
+    before = last.read_bytes()
+    builders.run_recipe(_pusht_cfg(tmp_path, "resume=true", "eval.n_episodes=1"))  # nothing to train
+    assert last.read_bytes() == before
+    assert read_checkpoint(last)["extra"]["recipe_config"]["resume"] is False
+    extra = read_checkpoint(last)["extra"]
+    assert extra["run_request"]["data.n_episodes"] == 2 and extra["run_request"]["seed"] == 0
+    with pytest.raises(ValueError, match=r"seed: checkpoint 0, this run 1.*resume=false.*output_dir"):
+        builders.run_recipe(_pusht_cfg(tmp_path, "resume=true", "seed=1"))
+    # another dataset request recorded in the checkpoint (demos shared through data.path) is named too
+    request = builders.run_request(_pusht_cfg(tmp_path, "data.n_episodes=4"))
+    assert request["data.n_episodes"] == 4 and request != extra["run_request"]

@@ -451,3 +451,60 @@ def test_checkpoint_every_without_a_checkpoint_dir_writes_nothing():
     assert summary.steps == 4 and [s for s, _ in summary.history] == [1, 2, 3, 4]
     with pytest.raises(ValueError, match="no checkpoint_dir"):
         trainer.save()  # an explicit save without a path still says why
+
+
+def test_a_train_call_that_trains_nothing_leaves_the_checkpoint_as_it_is(tmp_path):
+    """Trainer.train's final save happens only when this call trained steps (or there is no
+    checkpoint yet): a run whose checkpoint is already at ``steps`` used to rewrite last.pt with its
+    own checkpoint_extra (another run's labels on the old weights)."""
+    from awp_rl.checkpoint import read_checkpoint
+
+    cfg, storage = _cfg(), _storage()
+    first = _trainer(cfg, storage, tmp_path, steps=2)
+    first.checkpoint_extra = {"label": "run A"}
+    first.train()
+    path = tmp_path / "ckpt" / "last.pt"
+    before = path.read_bytes()
+    again = _trainer(cfg, storage, tmp_path, steps=2)
+    again.checkpoint_extra = {"label": "run B"}
+    assert again.resume() and again.step == 2
+    summary = again.train()
+    assert summary.steps == summary.start_step == 2
+    assert path.read_bytes() == before and read_checkpoint(path)["extra"]["label"] == "run A"
+    # more steps: trained here, so saved (with this run's extra)
+    more = _trainer(cfg, storage, tmp_path, steps=3)
+    more.checkpoint_extra = {"label": "run C"}
+    assert more.resume()
+    more.train()
+    assert read_checkpoint(path)["extra"]["step"] == 3 and read_checkpoint(path)["extra"]["label"] == "run C"
+    # nothing to train and no checkpoint yet: the initial weights are still written, as before
+    empty = _trainer(cfg, storage, tmp_path / "fresh", steps=1)
+    empty.steps = 0  # a Trainer of no steps (the recipes' make_scheduler refuses train.steps=0)
+    empty.train()
+    assert read_checkpoint(tmp_path / "fresh" / "ckpt" / "last.pt")["extra"]["step"] == 0
+
+
+def test_zero_train_steps_is_refused_naming_train_steps():
+    """make_scheduler names train.steps (it used to fall through ``0 or default`` into
+    ConstantThenLinear's 'need total_steps >= 1')."""
+    cfg = _cfg()
+    opt = torch.optim.AdamW([torch.nn.Parameter(torch.zeros(1))], lr=1e-3)
+    with pytest.raises(ValueError, match=r"train\.steps=0"):
+        B.make_scheduler(_cfg(**{"train.steps": 0}), opt)
+    with pytest.raises(ValueError, match=r"train\.steps=0"):
+        B.make_scheduler(cfg, opt, 0)  # an explicit 0 is not "the config's steps"
+    assert B.make_scheduler(cfg, opt, 4).lr_lambdas[0].total_steps == 4
+
+
+def test_a_policy_without_world_model_drops_it_from_x0_prediction_and_names_loss_p_action():
+    """model.with_world_model=false with the recipes' default x0_prediction=[world_model] used to fail
+    in AdaWorldPolicy naming no config field; p_action < 1 without a world model (nor force predictor)
+    is refused naming loss.p_action."""
+    cfg = _cfg(**{"model.with_world_model": "false", "model.x0_prediction": "[world_model]"})
+    policy = B.make_policy(cfg)
+    assert not policy.has("world_model") and policy.x0_prediction == ()
+    with pytest.raises(ValueError, match=r"loss\.p_action=0\.5.*model\.with_world_model"):
+        B.make_loss(cfg, policy)
+    assert B.make_loss(_cfg(**{"model.with_world_model": "false", "loss.p_action": 1.0}), policy).p_action == 1.0
+    # with a world model the stream stays x0-predicting
+    assert B.make_policy(_cfg(**{"model.x0_prediction": "[world_model]"})).x0_prediction == ("world_model",)

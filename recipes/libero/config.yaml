@@ -70,7 +70,9 @@ train:
   bf16: true
   log_every: 50
   checkpoint_every: 500
-  resume: true
+  resume: true                      # continue <output_dir>/checkpoints/last.pt; refused when it was trained on another
+                                    # data.path / key_map / suite / cameras / text / seed (use one output_dir per
+                                    # dataset) or past train.steps; false: train afresh, replacing that checkpoint and the logs
 
 logger:
   backend: csv                      # csv | tensorboard | wandb | none

@@ -39,7 +39,7 @@ from torchrl.envs import UnsqueezeTransform
 
 from awp_rl.builders import (make_loss, make_normalizers, make_optimizer, make_sampler, make_scheduler,
                              make_tokenizer, output_dir)
-from awp_rl.training import Trainer, fit_tokenizer, make_logger
+from awp_rl.training import LAST_CHECKPOINT, Trainer, _truncate_csv_logs, fit_tokenizer, make_logger
 
 VIEWS = ("pixels", "pixels_wrist")
 LIBERO_INSTALL = ("git clone https://github.com/Lifelong-Robot-Learning/LIBERO && pip install -e LIBERO "
@@ -371,6 +371,48 @@ def evaluate_libero(cfg: DictConfig, policy, text=None) -> list:
     return rows
 
 
+# what a checkpoint of this recipe was trained on (its extra["config"]): a resumed run must match it
+RESUME_FIELDS = ("data.path", "data.key_map", "data.normalizers", "env.suite", "env.image_size", "env.camera",
+                 "env.wrist_camera", "env.proprio_keys", "env.state_format", "text.embeddings", "text.encoder_path",
+                 "text.max_length", "seed")
+_PATH_FIELDS = ("data.path", "text.embeddings", "text.encoder_path")
+
+
+def _resume_value(config: dict, field: str):
+    value = config
+    for part in field.split("."):
+        if not isinstance(value, dict) or part not in value:
+            return None
+        value = value[part]
+    if field in _PATH_FIELDS and value is not None:
+        return str(Path(value).resolve())
+    return value
+
+
+def check_resume(cfg: DictConfig, path: Path) -> None:
+    """Refuse (ValueError) to resume the checkpoint at ``path`` when it was trained with another
+    dataset, column map, suite, cameras, text or seed (:data:`RESUME_FIELDS`, each difference named)
+    or is past ``train.steps``; nothing to check without a checkpoint. ``env.task_ids`` may differ:
+    it chooses only the evaluated tasks of the suite."""
+    from awp_rl.checkpoint import read_checkpoint
+
+    if not path.is_file():
+        return
+    extra = read_checkpoint(path)["extra"]
+    saved, now = extra.get("config"), OmegaConf.to_container(cfg, resolve=True)
+    if isinstance(saved, dict):
+        diffs = [f"{f}: checkpoint {_resume_value(saved, f)!r}, this run {_resume_value(now, f)!r}"
+                 for f in RESUME_FIELDS if _resume_value(saved, f) != _resume_value(now, f)]
+        if diffs:
+            raise ValueError(f"train.resume=true: {path} was trained with another configuration ({'; '.join(diffs)}); "
+                             "use another output_dir for this run, or train afresh with train.resume=false "
+                             "(which replaces the checkpoint)")
+    step, steps = extra.get("step"), int(cfg.train.steps)
+    if step is not None and int(step) > steps:
+        raise ValueError(f"train.resume=true: the checkpoint at step {int(step)} ({path}) is past train.steps={steps}: "
+                         f"set train.steps >= {int(step)}, or use another output_dir, or train.resume=false")
+
+
 def _env_for_seed(cfg, task_id, text, seed):
     return make_libero_env(cfg, task_id, seed=seed, text=text)
 
@@ -410,16 +452,22 @@ def main(cfg: DictConfig) -> None:
     loss = make_loss(cfg, policy)
     optimizer = make_optimizer(cfg, policy.parameters())
     steps = int(cfg.train.steps)
+    logger = make_logger(cfg.logger.backend, out / "logs")
     sampler = LiberoWindows(make_sampler(cfg, storage), storage, int(cfg.env.image_size), dims["views"], text, tasks)
     trainer = Trainer(policy, loss, sampler, optimizer, steps=steps, scheduler=make_scheduler(cfg, optimizer, steps),
                       grad_clip=cfg.train.grad_clip, ema_decay=cfg.train.ema_decay, bf16=bool(cfg.train.bf16),
                       log_every=int(cfg.train.log_every), checkpoint_every=int(cfg.train.checkpoint_every),
-                      checkpoint_dir=out / "checkpoints", logger=make_logger(cfg.logger.backend, out / "logs"),
+                      checkpoint_dir=out / "checkpoints", logger=logger,
                       checkpoint_extra={"recipe": "libero", "config": OmegaConf.to_container(cfg, resolve=True)})
-    if bool(cfg.train.resume) and trainer.resume():
-        print(f"[train] resumed at step {trainer.step}", flush=True)
-    summary = trainer.train()
-    path = trainer.save()
+    path = out / "checkpoints" / LAST_CHECKPOINT
+    if bool(cfg.train.resume):
+        check_resume(cfg, path)  # another dataset / suite / text, or past train.steps: refused, named
+        if trainer.resume():
+            print(f"[train] resumed at step {trainer.step}", flush=True)
+    else:  # a fresh run: the old checkpoint goes now (an interrupted fresh run must not resume it later)
+        path.unlink(missing_ok=True)
+    _truncate_csv_logs(logger, trainer.step)  # a fresh run's loss curve starts empty
+    summary = trainer.train()  # writes the checkpoint when it trained (or there is none)
     print(f"[train] {summary.steps} steps in {summary.seconds:.0f}s ({summary.samples_per_second:.1f} samples/s), "
           f"final loss {summary.final_loss:.4f}; checkpoint {path}", flush=True)
 

@@ -335,7 +335,8 @@ def make_normalizers(cfg: Any, storage):
 def make_sampler(cfg: Any, storage, *, rank: int = 0, batch_size: int | None = None):
     """Training windows over ``storage`` (``model.horizons``; ``train.batch_size`` per process).
 
-    The sampler of process ``rank`` is seeded with ``seed·1000 + rank``: each DDP replica sees other windows.
+    The sampler of process ``rank`` is seeded with ``seed·1000 + rank``: each DDP replica sees other windows
+    (the Trainer reseeds ranks > 0 from that seed once more, as it does any sampler given to it).
     """
     from awp_rl.data.windows import make_window_sampler
 
@@ -841,7 +842,8 @@ def write_report(cfg: Any, rows, meta: Mapping[str, Any] | None = None,
     out = Path(_get(cfg, "results_dir", "results"))
     meta = {**dict(meta or {}), "config": OmegaConf.to_container(cfg, resolve=True)}
     key = score_key(cfg)
-    text = (CONTACT_SCORE_TEXT if key == "coverage" else None if key is None and _task(cfg) == "pusht"
+    task = _task(cfg)
+    text = (CONTACT_SCORE_TEXT if task == "contact" and key == "coverage" else None if key is None and task == "pusht"
             else f"the per-episode maximum of {key or 'the reward'}")
     paths = write_results(rows, out, name=name, title=f"{_task(cfg)} — {name}", meta=meta, score_text=text)
     try:

@@ -213,3 +213,15 @@ def test_renders_when_another_awp_rl_module_imported_mujoco_first():
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=120)
     assert out.returncode == 0, out.stderr[-2000:]
     assert out.stdout.strip().splitlines()[-1] == "(3, 16, 16)"
+
+
+def test_the_headless_default_is_linux_only():
+    """mujoco refuses MUJOCO_GL=egl on macOS and Windows at import (and torchrl.envs imports it):
+    awp_rl sets the default on Linux only."""
+    import subprocess
+    import sys
+
+    code = "import os, sys\nsys.platform = 'darwin'\nimport awp_rl\nprint(os.environ.get('MUJOCO_GL'))\n"
+    env = {k: v for k, v in os.environ.items() if k != "MUJOCO_GL"}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0 and out.stdout.strip() == "None", out.stderr[-1000:]

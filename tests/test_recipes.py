@@ -390,6 +390,9 @@ def test_contact_scores_by_coverage_unless_told_otherwise(monkeypatch, tmp_path)
         cfg = {**base, "results_dir": str(tmp_path), "eval": {**base["eval"], **({} if score == "absent" else {"score_key": score})}}
         builders.write_report(cfg, [])
     assert texts == [results.CONTACT_SCORE_TEXT, "the per-episode maximum of the reward"]
+    pusht = {"env": {"name": "pusht"}, "results_dir": str(tmp_path), "eval": {"score_key": "coverage"}}
+    builders.write_report(pusht, [])  # PushT's env has a coverage too: not the board's erased fraction
+    assert texts[-1] == "the per-episode maximum of coverage"
 
 
 def test_contact_adaol_row_sums_the_reward_and_scores_by_coverage(monkeypatch):

@@ -46,7 +46,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Mapping, Sequence
 
-import awp_rl  # noqa: E402,F401  (sets MUJOCO_GL=egl before mujoco is imported)
+import awp_rl  # noqa: E402,F401  (on Linux sets MUJOCO_GL=egl before mujoco is imported)
 
 import numpy as np
 import torch

@@ -401,7 +401,7 @@ def make_trained_tokenizer(cfg: Any, storage, *, dist_info=None, progress: bool 
     (:func:`~awp_rl.training.fit_tokenizer`); otherwise it is retrained. Under DDP rank 0 trains it
     and the other ranks load it.
     """
-    from awp_rl.training import DistInfo, fit_tokenizer
+    from awp_rl.training import DistInfo, fit_tokenizer, require_training_steps
 
     cfg = as_config(cfg)
     dist_info = dist_info or DistInfo()
@@ -409,9 +409,7 @@ def make_trained_tokenizer(cfg: Any, storage, *, dist_info=None, progress: bool 
     steps = int(_get(cfg, "tokenizer.train.steps", 0))
     if not getattr(tokenizer, "trainable", False):
         return tokenizer
-    if steps <= 0:
-        raise ValueError(f"tokenizer.train.steps={steps}: {tokenizer.kind} is trainable: set tokenizer.train.steps > 0, "
-                         "or the policy freezes a random encoder")
+    require_training_steps(tokenizer, steps)  # on every rank, before rank 0 trains and the others wait
     path = Path(_get(cfg, "output_dir", "outputs")) / f"tokenizer_{len(storage)}steps.pt"
     kwargs = dict(steps=steps, batch_size=int(_get(cfg, "tokenizer.train.batch_size", 64)),
                   lr=float(_get(cfg, "tokenizer.train.lr", 1e-3)), keys=task_dims(cfg)["views"],

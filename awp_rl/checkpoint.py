@@ -48,7 +48,16 @@ def save_checkpoint(path: str | os.PathLike, policy: AdaWorldPolicy, extra: dict
     >>> loaded, payload = load_checkpoint(path)
     >>> payload["extra"]["step"], type(loaded).__name__
     (3, 'AdaWorldPolicy')
+
+    A policy carrying LoRA adapters (:func:`awp_rl.modules.lora.add_lora`) is refused: its config
+    has no adapters, so :func:`load_checkpoint` could not rebuild it.
     """
+    from awp_rl.modules.lora import has_lora  # lazily: peft is an extra (has_lora itself does not import it)
+
+    if has_lora(policy):
+        raise ValueError("save_checkpoint: the policy carries LoRA adapters, which load_checkpoint cannot rebuild: "
+                         "fold them in with awp_rl.modules.lora.merge_lora(policy) (or drop them with remove_lora) "
+                         "before saving, or save only the adapters with awp_rl.modules.lora.save_adapters")
     config, state_dict = _plain(policy.config()), policy.state_dict()
     payload = {"format": FORMAT, "version": VERSION, "config": config, "state_dict": state_dict,
                "extra": extra or {}, "checksum": _checksum(config, state_dict)}

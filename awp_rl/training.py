@@ -567,6 +567,14 @@ def _frames_fingerprint(storage, keys: Sequence[str], n: int = 8) -> dict:
     return {"n_steps": total, "frames_crc32": crc}
 
 
+def require_training_steps(tokenizer, steps: int) -> None:
+    """A trainable tokenizer with ``steps <= 0`` is refused: the policy freezes its tokenizer, so it
+    would freeze a random, uncalibrated encoder."""
+    if getattr(tokenizer, "trainable", False) and int(steps) <= 0:
+        raise ValueError(f"tokenizer.train.steps={int(steps)}: {tokenizer.kind} is trainable: set tokenizer.train.steps > 0, "
+                         "or the policy freezes a random encoder")
+
+
 def fit_tokenizer(tokenizer, storage, path: str | os.PathLike, *, steps: int, resume: bool = True,
                   **kwargs) -> tuple[Any, dict]:
     """Train ``tokenizer`` (if trainable) and save it to ``path`` atomically; with ``resume`` and
@@ -574,10 +582,13 @@ def fit_tokenizer(tokenizer, storage, path: str | os.PathLike, *, steps: int, re
     ``batch_size``, ``lr``, ``seed``, ``keys``, ``calibration_frames``) and data (the step count
     and a CRC of a few frames), load that one instead; otherwise retrain and replace it.
 
-    Returns ``(tokenizer, info)``; ``info`` has ``trained`` / ``loaded`` and the final loss.
+    Returns ``(tokenizer, info)``; ``info`` has ``trained`` / ``loaded`` and the final loss. A
+    trainable tokenizer needs ``steps > 0`` (the policy freezes its tokenizer); a fixed one is
+    returned as is.
     """
-    if not getattr(tokenizer, "trainable", False) or int(steps) == 0:
+    if not getattr(tokenizer, "trainable", False):
         return tokenizer, {"trained": False, "loaded": False}
+    require_training_steps(tokenizer, steps)
     path = Path(path)
     settings = _tokenizer_train_settings(kwargs)
     data = _frames_fingerprint(storage, settings["keys"])

@@ -228,3 +228,30 @@ def test_extra_that_would_not_load_is_refused_before_the_file_is_touched(tmp_pat
     assert path.read_bytes() == before
     assert sorted(p.name for p in tmp_path.iterdir()) == ["awp.pt"]
     assert load_checkpoint(path)[1]["extra"]["step"] == 1
+
+
+def test_save_checkpoint_refuses_a_lora_adapted_policy(tmp_path):
+    """A policy with LoRA adapters would be saved but never rebuilt by load_checkpoint: refused up front
+    (nothing written), pointing to merge_lora / remove_lora / save_adapters; merged, it saves and loads."""
+    pytest.importorskip("peft")
+    from awp_rl.modules.lora import add_lora, merge_lora
+    policy = _make_policy(normalizers=False)
+    add_lora(policy, rank=4, layers=1)
+    with pytest.raises(ValueError, match=r"(?s)LoRA adapters.*merge_lora.*remove_lora.*save_adapters"):
+        save_checkpoint(tmp_path / "adapted.pt", policy)
+    assert not (tmp_path / "adapted.pt").exists()
+    merge_lora(policy)
+    loaded, _ = load_checkpoint(save_checkpoint(tmp_path / "merged.pt", policy))
+    assert all(torch.equal(a, b) for a, b in zip(loaded.state_dict().values(), policy.state_dict().values()))
+
+
+def test_save_checkpoint_needs_no_peft_for_a_plain_policy(tmp_path, monkeypatch):
+    """The LoRA check imports awp_rl.modules.lora lazily and that module needs no peft: without peft, a plain
+    policy still saves."""
+    import sys
+    for name in [m for m in sys.modules if m == "peft" or m.startswith("peft.") or m == "awp_rl.modules.lora"]:
+        monkeypatch.delitem(sys.modules, name)
+    monkeypatch.setitem(sys.modules, "peft", None)  # import peft -> ImportError
+    policy = _make_policy(normalizers=False)
+    loaded, _ = load_checkpoint(save_checkpoint(tmp_path / "plain.pt", policy))
+    assert type(loaded) is AdaWorldPolicy

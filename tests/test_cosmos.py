@@ -488,3 +488,45 @@ def test_world_model_matches_diffusers(case):
     diff = (got - expected).abs().max().item()
     print(f"{case}: max |diff| = {diff:.3e}")
     assert diff <= 1e-5, f"{case}: max |diff| {diff:.3e}"
+
+
+def test_strict_false_reports_and_warns_about_shape_mismatches(tmp_path):
+    """strict=False skips a weight of another shape: the result lists it (shape_mismatch) and a UserWarning says so."""
+    from awp_rl.modules.config import StreamConfig
+    from awp_rl.modules.world_model import WorldModelNet
+    src = WorldModelNet(StreamConfig(dim=32, depth=1, num_heads=2, head_dim=16, in_channels=4))
+    f = tmp_path / "w.pt"
+    torch.save({"model": ours_to_nvidia(src.state_dict())}, f)
+    net = WorldModelNet(StreamConfig(dim=32, depth=1, num_heads=2, head_dim=16, in_channels=8))
+    with pytest.warns(UserWarning, match=r"(?s)2 weight\(s\) of another shape.*x_embedder\.proj\.1\.weight"):
+        result = load_cosmos_checkpoint(net, f, strict=False)
+    assert sorted(result.shape_mismatch) == ["final_layer.linear.weight", "x_embedder.proj.1.weight"]
+    assert not set(result.shape_mismatch) & set(result.loaded)
+    same = WorldModelNet(StreamConfig(dim=32, depth=1, num_heads=2, head_dim=16, in_channels=4))
+    import warnings
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert load_cosmos_checkpoint(same, f, strict=False).shape_mismatch == []
+
+
+def test_assign_on_meta_refuses_parameters_left_on_meta(tmp_path):
+    """A meta-built net loaded with assign=True: the AWP additions a Cosmos checkpoint lacks would stay on meta;
+    refused, naming them. With every weight in the checkpoint, nothing is left on meta and it loads."""
+    from awp_rl.modules.config import StreamConfig
+    from awp_rl.modules.cosmos import AWP_ADDITIONS
+    from awp_rl.modules.world_model import WorldModelNet
+    cfg = StreamConfig(dim=32, depth=1, num_heads=2, head_dim=16, in_channels=4, state_dim=3, text_dim=8)
+    src = WorldModelNet(cfg)
+    f = tmp_path / "cosmos.pt"
+    torch.save({"model": ours_to_nvidia({k: v for k, v in src.state_dict().items() if not k.startswith(AWP_ADDITIONS)})}, f)
+    with torch.device("meta"):
+        net = WorldModelNet(cfg)
+    with pytest.raises(RuntimeError, match=r"(?s)still on the meta device.*initialise.*cond_embedder\.state_mlp"):
+        load_cosmos_checkpoint(net, f, assign=True)
+    full = tmp_path / "full.pt"
+    torch.save({"model": ours_to_nvidia(src.state_dict())}, full)
+    with torch.device("meta"):
+        net = WorldModelNet(cfg)
+    load_cosmos_checkpoint(net, full, assign=True)
+    assert not any(p.is_meta for p in net.parameters())
+    assert all(torch.equal(a, b) for a, b in zip(net.state_dict().values(), src.state_dict().values()))

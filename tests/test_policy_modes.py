@@ -432,3 +432,18 @@ def test_compiled_policy_pickles_and_acts_the_same_after_loading():
         next(restored.parameters()).add_(1.0)
     with pytest.raises(RuntimeError, match="for_inference"):
         restored._check_frozen()
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.bfloat16])
+def test_text_embedding_is_cast_to_the_model_dtype(dtype):
+    """A float64 (numpy) or bf16 (T5 in bf16) text embedding is read in the model's dtype, like state."""
+    from dataclasses import replace
+    sizes = preset("tiny", latent_channels=192)
+    wm = WorldModel(replace(sizes.world_model, text_dim=16, text_pool_dim=16))
+    ae = ActionExpert(replace(sizes.action_expert, text_pool_dim=16))
+    pol = AdaWorldPolicy(wm, ae, tokenizer=PixelPatchTokenizer(8), horizons=sizes.horizons, num_steps=1)
+    td = TensorDict({"pixels": torch.randint(0, 255, (B, 2, 3, 32, 32), dtype=torch.uint8),
+                     "state": torch.randn(B, 2, 2), "text_embedding": torch.randn(B, 5, 16).to(dtype)}, batch_size=[B])
+    assert pol.prepare(td).text.dtype == torch.float32
+    out = pol.act(td)
+    assert out["action"].dtype == torch.float32 and torch.isfinite(out["action"]).all()

@@ -139,3 +139,29 @@ def test_joined_streams_must_share_heads():
     torch.manual_seed(0)
     assert AdaWorldPolicy(WorldModel(sizes.world_model), ActionExpert(replace(sizes.action_expert, depth=3)),
                           tokenizer=PixelPatchTokenizer(4), fusion="concat").fusion == "concat"
+
+
+@pytest.mark.parametrize("bad", [dict(patch_size=(1, 2.5, 2)), dict(patch_size=(1, True, 2)), dict(max_size=(0.5, 1, 1)),
+                                 dict(max_size=(64.0, 64, 64)), dict(text_dim=0), dict(text_dim=8.0), dict(state_dim=0),
+                                 dict(state_dim=-3), dict(state_dim=True), dict(text_pool_dim=-1),
+                                 dict(timestep_scale=float("nan")), dict(timestep_scale=0.0),
+                                 dict(timestep_scale=float("inf")), dict(timestep_scale=-1.0), dict(dim=True),
+                                 dict(rope_scale=(1.0, float("nan"), 1.0))])
+def test_stream_config_refuses_values_it_would_truncate_or_misread(bad):
+    """Float patch / grid sizes were truncated silently, 0 / negative widths and a NaN / 0 timestep scale accepted."""
+    from awp_rl.modules.config import StreamConfig
+    field_name = next(iter(bad))
+    with pytest.raises(ValueError, match=rf"StreamConfig\.{field_name} must be"):
+        StreamConfig(**{**dict(dim=32, depth=1, num_heads=2, head_dim=16, in_channels=4), **bad})
+
+
+def test_stream_config_still_accepts_valid_values():
+    import numpy as np
+
+    from awp_rl.modules.config import StreamConfig
+    c = StreamConfig(dim=32, depth=1, num_heads=2, head_dim=16, in_channels=4, patch_size=[1, np.int64(2), 2],
+                     max_size=(8, 8, 8), text_dim=8, state_dim=3, text_pool_dim=8, timestep_scale=1000, rope_scale=(1, 3, 3.0))
+    assert c.patch_size == (1, 2, 2) and c.rope_scale == (1.0, 3.0, 3.0) and c.timestep_scale == 1000
+    for name in PRESETS:
+        sizes = preset(name)
+        assert sizes.world_model is not None and sizes.action_expert is not None

@@ -156,3 +156,40 @@ def test_wrong_feature_size_is_named(prefix):
 def test_wrong_config_type():
     with pytest.raises(TypeError, match="StreamConfig"):
         ActionExpert({"dim": 32})
+
+
+def test_streams_refuse_a_mask_or_flow_time_of_another_shape():
+    """mask and t must have the token layout ([B, V, T] / [B, N]): another shape used to regroup the flow
+    times silently (or fail with a bare IndexError for t [B])."""
+    from awp_rl.modules.action_expert import ActionExpertNet
+    from awp_rl.modules.config import StreamConfig
+    from awp_rl.modules.world_model import WorldModelNet
+    wm = WorldModelNet(StreamConfig(dim=32, depth=1, num_heads=2, head_dim=16, in_channels=4, patch_size=(1, 1, 1)))
+    x = torch.randn(1, 1, 2, 4, 2, 2)
+    for mask, t in ((torch.ones(1, 1, 2), torch.rand(1, 1, 4)), (torch.ones(1, 1, 2), torch.rand(1, 1, 8)),
+                    (torch.ones(1, 1, 3), torch.rand(1, 1, 2)), (torch.ones(1, 1, 2), torch.rand(1))):
+        with pytest.raises(ValueError, match=r"WorldModelNet: mask and t must both have shape \[1, 1, 2\]"):
+            wm(x, mask, t)
+    assert wm(x, torch.ones(1, 1, 2), torch.rand(1, 1, 2)).shape == x.shape
+    ae = ActionExpertNet(StreamConfig(dim=32, depth=1, num_heads=2, head_dim=16, in_channels=2))
+    xa = torch.randn(2, 8, 2)
+    for mask, t in ((torch.zeros(2, 8), torch.rand(2, 4)), (torch.zeros(2, 8), torch.rand(2)),
+                    (torch.zeros(2, 4), torch.rand(2, 8))):
+        with pytest.raises(ValueError, match=r"ActionExpertNet: mask and t must both have shape \[2, 8\]"):
+            ae(xa, mask, t)
+    assert ae(xa, torch.zeros(2, 8), torch.rand(2, 8)).shape == xa.shape
+
+
+def test_world_model_refuses_mixed_frames_in_one_temporal_patch():
+    """With a temporal patch pt > 1 a token spans pt latent frames: a known and a target frame (or two flow
+    times) in one patch are refused; constant within each patch is accepted."""
+    from awp_rl.modules.config import StreamConfig
+    from awp_rl.modules.world_model import WorldModelNet
+    net = WorldModelNet(StreamConfig(dim=32, depth=1, num_heads=2, head_dim=16, in_channels=4, patch_size=(2, 2, 2)))
+    x = torch.randn(1, 1, 4, 4, 4, 4)
+    with pytest.raises(ValueError, match=r"temporal patch size 2, mask must be constant"):
+        net(x, torch.tensor([[[1, 0, 0, 0]]]), torch.tensor([[[0.0, 0.7, 0.7, 0.7]]]))
+    with pytest.raises(ValueError, match=r"temporal patch size 2, t must be constant"):
+        net(x, torch.zeros(1, 1, 4), torch.tensor([[[0.3, 0.7, 0.7, 0.7]]]))
+    out = net(x, torch.tensor([[[1, 1, 0, 0]]]), torch.tensor([[[0.0, 0.0, 0.7, 0.7]]]))
+    assert out.shape == x.shape

@@ -134,3 +134,17 @@ def test_multi_view_frames_are_encoded_per_view():
     torch.testing.assert_close(policy.encode(td, future=True)[:, 1], tok.encode(td["next", "pixels_wrist"]))
     # the policy keeps the (separately trained) tokenizer frozen
     assert not any(p.requires_grad for p in policy.tokenizer.parameters())
+
+
+@pytest.mark.parametrize("dtype", [torch.float64, torch.bfloat16])
+def test_conv_autoencoder_computes_in_its_own_dtype(dtype):
+    """A tokenizer (or a policy holding one) moved to float64 / bf16 encodes and decodes in that dtype."""
+    tok = ConvAutoencoderTokenizer(latent_channels=4, downsample=8, base_channels=8).to(dtype)
+    px = _frames(t=2)
+    z = tok.encode(px)
+    assert z.dtype == dtype and z.shape == (2, 2, 4, 4, 4)
+    assert tok.decode(z).dtype == dtype
+    assert torch.isfinite(tok.loss(px))
+    pol = AdaWorldPolicy.from_preset("tiny", tokenizer=ConvAutoencoderTokenizer(4, 8, 8), num_steps=1).to(dtype)
+    td = TensorDict({"pixels": px, "state": torch.randn(2, 2, 2, dtype=dtype)}, batch_size=[2])
+    assert pol.act(td)["action"].dtype == dtype

@@ -508,3 +508,16 @@ def test_a_policy_without_world_model_drops_it_from_x0_prediction_and_names_loss
     assert B.make_loss(_cfg(**{"model.with_world_model": "false", "loss.p_action": 1.0}), policy).p_action == 1.0
     # with a world model the stream stays x0-predicting
     assert B.make_policy(_cfg(**{"model.x0_prediction": "[world_model]"})).x0_prediction == ("world_model",)
+
+
+@pytest.mark.parametrize("steps", [0, -1])
+def test_fit_tokenizer_refuses_a_trainable_tokenizer_with_no_steps(tmp_path, steps):
+    """fit_tokenizer (the LIBERO recipe calls it directly) refuses steps <= 0 for a trainable tokenizer, as
+    make_trained_tokenizer does: the policy would freeze a random, uncalibrated encoder. A fixed one passes."""
+    from awp_rl.modules import PixelPatchTokenizer
+    tok = ConvAutoencoderTokenizer(latent_channels=4, downsample=8, base_channels=8)
+    with pytest.raises(ValueError, match=r"tokenizer\.train\.steps=-?\d+: conv_autoencoder is trainable"):
+        fit_tokenizer(tok, None, tmp_path / "t.pt", steps=steps)
+    assert not (tmp_path / "t.pt").exists()
+    fixed = PixelPatchTokenizer(8)
+    assert fit_tokenizer(fixed, None, tmp_path / "p.pt", steps=steps) == (fixed, {"trained": False, "loaded": False})

@@ -6,6 +6,8 @@ attention head count and head dim (each projects its width to ``num_heads * head
 """
 from __future__ import annotations
 
+import math
+import numbers
 from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any
 
@@ -13,6 +15,11 @@ from typing import Any
 def _check(cond: bool, msg: str) -> None:
     if not cond:
         raise ValueError(msg)
+
+
+def _positive_int(value: Any) -> bool:
+    """An int > 0 (numpy ints too), not a bool (``True`` is an int to Python) nor a float (would be truncated)."""
+    return isinstance(value, numbers.Integral) and not isinstance(value, bool) and value > 0
 
 
 @dataclass(frozen=True)
@@ -63,23 +70,29 @@ class StreamConfig:
     qk_norm_eps: float = 1e-6
 
     def __post_init__(self) -> None:
-        for name in ("dim", "depth", "num_heads", "head_dim", "adaln_lora_dim", "in_channels"):
+        for name in ("dim", "depth", "num_heads", "head_dim", "adaln_lora_dim", "in_channels", "max_len", "max_views"):
             value = getattr(self, name)
-            _check(isinstance(value, int) and value > 0, f"StreamConfig.{name} must be a positive int, got {value!r}")
-        for name in ("max_len", "max_views"):
+            _check(isinstance(value, int) and _positive_int(value), f"StreamConfig.{name} must be a positive int, got {value!r}")
+        for name in ("out_channels", "text_dim", "state_dim", "text_pool_dim"):
             value = getattr(self, name)
-            _check(isinstance(value, int) and value > 0, f"StreamConfig.{name} must be a positive int, got {value!r}")
-        _check(self.out_channels is None or (isinstance(self.out_channels, int) and self.out_channels > 0),
-               f"StreamConfig.out_channels must be a positive int or None, got {self.out_channels!r}")
+            _check(value is None or (isinstance(value, int) and _positive_int(value)),
+                   f"StreamConfig.{name} must be a positive int or None (off), got {value!r}")
+        _check(isinstance(self.timestep_scale, (int, float)) and not isinstance(self.timestep_scale, bool)
+               and math.isfinite(self.timestep_scale) and self.timestep_scale > 0,
+               f"StreamConfig.timestep_scale must be a finite number > 0, got {self.timestep_scale!r}")
         _check(self.head_dim % 2 == 0, f"StreamConfig.head_dim must be even for RoPE, got {self.head_dim}")
         _check(self.dim % 2 == 0, f"StreamConfig.dim must be even (sin and cos halves of the timestep embedding), "
                                   f"got {self.dim}")
         _check(self.mlp_ratio > 0 and int(self.dim * self.mlp_ratio) > 0,
                f"StreamConfig.mlp_ratio must give an MLP of at least one unit (mlp_ratio * dim >= 1), got {self.mlp_ratio}")
-        for name in ("patch_size", "rope_scale", "max_size"):
+        for name in ("patch_size", "max_size"):
             value = getattr(self, name)
-            _check(len(value) == 3 and all(v > 0 for v in value),
-                   f"StreamConfig.{name} must be three positive values (t, h, w), got {value!r}")
+            _check(len(value) == 3 and all(_positive_int(v) for v in value),
+                   f"StreamConfig.{name} must be three positive ints (t, h, w), got {value!r}")
+        value = self.rope_scale
+        _check(len(value) == 3 and all(isinstance(v, numbers.Real) and not isinstance(v, bool) and math.isfinite(v)
+                                       and v > 0 for v in value),
+               f"StreamConfig.rope_scale must be three positive values (t, h, w; finite), got {value!r}")
         # dataclasses from YAML/JSON come back as lists: normalise to tuples
         object.__setattr__(self, "patch_size", tuple(int(p) for p in self.patch_size))
         object.__setattr__(self, "rope_scale", tuple(float(r) for r in self.rope_scale))

@@ -26,6 +26,7 @@ from __future__ import annotations
 import json
 import os
 import re
+import warnings
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -195,6 +196,7 @@ class CosmosLoadResult:
     loaded: list[str] = field(default_factory=list)
     missing: list[str] = field(default_factory=list)  # in the net, not in the checkpoint (AWP additions ok)
     unexpected: list[str] = field(default_factory=list)  # in the checkpoint, not in the net
+    shape_mismatch: list[str] = field(default_factory=list)  # in both, shapes differ: not loaded (strict=False)
 
 
 def load_cosmos_checkpoint(
@@ -239,8 +241,8 @@ def load_cosmos_checkpoint(
     own = world_model_net.state_dict()
     missing = [k for k in own if k not in sd]
     unexpected = [k for k in sd if k not in own]
-    bad_shape = [f"{k}: checkpoint {tuple(sd[k].shape)} vs net {tuple(own[k].shape)}"
-                 for k in own if k in sd and tuple(sd[k].shape) != tuple(own[k].shape)]
+    shape_mismatch = [k for k in own if k in sd and tuple(sd[k].shape) != tuple(own[k].shape)]
+    bad_shape = [f"{k}: checkpoint {tuple(sd[k].shape)} vs net {tuple(own[k].shape)}" for k in shape_mismatch]
     fatal_missing = [k for k in missing if not k.startswith(AWP_ADDITIONS)]
     bad_config = _config_mismatch(world_model_net, config)
     if strict and (fatal_missing or unexpected or bad_shape or bad_config):
@@ -251,9 +253,21 @@ def load_cosmos_checkpoint(
             + _listing("shape mismatch", bad_shape)
             + _listing("config.json differs from the network's config (checkpoint vs net)", bad_config)
         )
+    if bad_shape:  # strict=False: these keep the network's own values; say so
+        warnings.warn(f"Cosmos checkpoint {os.fspath(path)!r}: {len(bad_shape)} weight(s) of another shape "
+                      f"not loaded (they keep the network's values):\n" + _listing("shape mismatch", bad_shape),
+                      UserWarning, stacklevel=2)
     load = {k: v for k, v in sd.items() if k in own and tuple(v.shape) == tuple(own[k].shape)}
     world_model_net.load_state_dict(load, strict=False, assign=assign)
-    return CosmosLoadResult(format=fmt, loaded=sorted(load), missing=missing, unexpected=unexpected)
+    on_meta = [n for n, p in world_model_net.named_parameters() if p.is_meta]
+    if on_meta:  # a net built on the meta device: what the checkpoint did not give has no values
+        raise RuntimeError(
+            f"Cosmos checkpoint {os.fspath(path)!r}: after loading, parameters not in the checkpoint are still on "
+            "the meta device (the network was built there); initialise them before use, e.g. build the network "
+            "on a real device (or materialise these with to_empty() and their init) and load with assign=False:\n"
+            + _listing("on the meta device", on_meta))
+    return CosmosLoadResult(format=fmt, loaded=sorted(load), missing=missing, unexpected=unexpected,
+                            shape_mismatch=shape_mismatch)
 
 
 def _listing(title: str, keys: list[str], limit: int = 40) -> str:

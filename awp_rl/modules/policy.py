@@ -399,7 +399,7 @@ class AdaWorldPolicy(TensorDictModuleBase):
             p.state = self._norm("state", self._seq(td, k.state, 1, state_dim, "history (last state)", b)[:, -1]).to(dev)
         text = td.get(k.text, None)
         if text is not None:
-            p.text = self._text(text.reshape(b, *text.shape[td.batch_dims:]), k.text).to(dev)
+            p.text = self._text(text.reshape(b, *text.shape[td.batch_dims:]), k.text).to(dev, self._dtype())
         elif not self.__dict__.get("_warned_no_text", False):
             self._warn_no_text(k.text)
         if self.has("force"):

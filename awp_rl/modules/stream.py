@@ -128,6 +128,15 @@ class StreamNet(nn.Module):
         return twin
 
 
+def check_mask_and_t(owner: str, mask: torch.Tensor, t: torch.Tensor, layout: tuple[int, ...], what: str) -> None:
+    """Refuse a mask or flow time ``t`` whose shape is not the token layout ``layout`` (named ValueError):
+    another shape would regroup the tokens' flow times silently (or fail with a bare IndexError)."""
+    want = tuple(int(n) for n in layout)
+    if tuple(mask.shape) != want or tuple(t.shape) != want:
+        raise ValueError(f"{owner}: mask and t must both have shape {list(want)} ({what}), "
+                         f"got mask {list(mask.shape)} and t {list(t.shape)}")
+
+
 def uniform_groups(t: torch.Tensor, known: torch.Tensor) -> torch.Tensor:
     """Per-token flow times ``t`` [B, N] -> ``[B, 1]`` (one conditioning group per sample) when every
     token of each sample is of one kind (all known or all targets) and has one time; else ``t``.
@@ -172,6 +181,7 @@ class SequenceStreamNet(StreamNet):
             raise ValueError(f"{type(self).__name__}: expected {self.cfg.in_channels} features per token, got x of shape {tuple(x.shape)}")
         if n > self.cfg.max_len:
             raise ValueError(f"{type(self).__name__}: sequence of {n} tokens exceeds max_len={self.cfg.max_len}")
+        check_mask_and_t(type(self).__name__, mask, t, (b, n), "[B, N]: one per token of x")
         known = mask.bool()
         tokens = self.x_embedder(torch.cat([x, known.unsqueeze(-1).to(x.dtype)], dim=-1))  # [B, N, F+1] -> [B, N, D]
         tokens = tokens + self.pos_embed[:n].to(tokens.dtype)

@@ -136,10 +136,14 @@ class ConvAutoencoderTokenizer(Tokenizer):
         self.register_buffer("latent_mean", torch.zeros(latent_channels))
         self.register_buffer("latent_std", torch.ones(latent_channels))
 
+    def _weight_dtype(self) -> torch.dtype:
+        return self.encoder[-1].weight.dtype
+
     def _raw_encode(self, pixels: torch.Tensor) -> torch.Tensor:
         self._check(pixels)
         b = pixels.shape[0]
         x = rearrange(to_unit(pixels) * 2 - 1, "b t c h w -> (b t) c h w")
+        x = x.to(self._weight_dtype())  # to_unit gives float32; a float64 / bf16 tokenizer computes in its own dtype
         return rearrange(self.encoder(x), "(b t) c h w -> b t c h w", b=b)
 
     def encode(self, pixels: torch.Tensor) -> torch.Tensor:
@@ -149,12 +153,12 @@ class ConvAutoencoderTokenizer(Tokenizer):
     def decode(self, latents: torch.Tensor) -> torch.Tensor:
         b = latents.shape[0]
         z = latents * self.latent_std[:, None, None] + self.latent_mean[:, None, None]
-        x = self.decoder(rearrange(z, "b t c h w -> (b t) c h w"))
+        x = self.decoder(rearrange(z, "b t c h w -> (b t) c h w").to(self._weight_dtype()))
         return rearrange((x + 1) / 2, "(b t) c h w -> b t c h w", b=b).clamp(0, 1)
 
     def loss(self, pixels: torch.Tensor) -> torch.Tensor:
         """Reconstruction MSE in [-1, 1] pixel space (the tokenizer's training loss)."""
-        target = to_unit(pixels) * 2 - 1
+        target = (to_unit(pixels) * 2 - 1).to(self._weight_dtype())
         z = self._raw_encode(pixels)
         b = z.shape[0]
         recon = self.decoder(rearrange(z, "b t c h w -> (b t) c h w"))

@@ -17,7 +17,7 @@ from torch import nn
 
 from awp_rl.modules.config import StreamConfig
 from awp_rl.modules.rope import rope_3d
-from awp_rl.modules.stream import StreamModule, StreamNet, StreamTokens
+from awp_rl.modules.stream import StreamModule, StreamNet, StreamTokens, check_mask_and_t
 
 
 class PatchEmbed(nn.Module):
@@ -68,7 +68,15 @@ class WorldModelNet(StreamNet):
             raise ValueError(f"WorldModelNet: latent grid (T={tt}, h={h}, w={w}) must be divisible by patch {cfg.patch_size}")
         if v > cfg.max_views:
             raise ValueError(f"WorldModelNet: {v} views exceed max_views={cfg.max_views}")
+        check_mask_and_t("WorldModelNet", mask, t, (b, v, tt), "[B, V, T]: one per latent frame of x")
         known = mask.bool()
+        if pt > 1:  # a token spans pt latent frames: they must share the mask bit and the flow time
+            for name, val in (("mask", known), ("t", t)):
+                groups = val.reshape(b, v, tt // pt, pt)
+                if not (groups == groups[..., :1]).all():
+                    raise ValueError(f"WorldModelNet: with temporal patch size {pt}, {name} must be constant within "
+                                     f"each group of {pt} latent frames (one token spans them; a known and a target "
+                                     f"frame cannot share one), got {name} {val.tolist() if val.numel() <= 64 else list(val.shape)}")
         chans = [x, known[..., None, None, None].to(x.dtype).expand(b, v, tt, 1, h, w)]
         if cfg.concat_padding_mask:
             pad = torch.zeros(b, v, tt, 1, h, w, dtype=x.dtype, device=x.device)

@@ -858,7 +858,7 @@ def write_report(cfg: Any, rows, meta: Mapping[str, Any] | None = None,
 
 def write_imagination_grid(cfg: Any, policy, path: str | os.PathLike) -> Path | None:
     """The paper's qualitative figure: in each domain of ``eval.domains`` (rows, in that order), from
-    the first evaluation seed after one executed chunk, the real frames of the next executed chunk
+    the first evaluation seed (whose episode lasts two chunks) after one executed chunk, the real frames of the next executed chunk
     above the policy's imagination of them (mode II, first camera). ``None`` for a policy without a
     world model."""
     from awp_rl.evaluation import imagination_rollout
@@ -867,11 +867,20 @@ def write_imagination_grid(cfg: Any, policy, path: str | os.PathLike) -> Path | 
     cfg = as_config(cfg)
     if not policy.has("world_model"):
         return None
-    seed = eval_seeds(cfg)[0]
     steps = _get(cfg, "eval.num_steps", None)
-    windows = [imagination_rollout(policy, factory, seed, warmup_steps=policy.horizons.horizon, num_steps=steps,
-                                   generator=torch.Generator().manual_seed(seed))
-               for factory in make_domains(cfg).values()]
+
+    def rollout(factory):  # the first evaluation seed whose episode lasts the two chunks
+        for seed in eval_seeds(cfg)[:10]:
+            try:
+                return imagination_rollout(policy, factory, seed, warmup_steps=policy.horizons.horizon,
+                                           num_steps=steps, generator=torch.Generator().manual_seed(seed))
+            except RuntimeError as err:
+                if "episode" not in str(err):
+                    raise
+        raise RuntimeError("write_imagination_grid: every one of the first 10 evaluation seeds' episodes ended "
+                           "within two chunks")
+
+    windows = [rollout(factory) for factory in make_domains(cfg).values()]
     return save_imagination_grid(torch.cat(windows), path, view=policy.keys.views[0], max_samples=len(windows))
 
 

@@ -31,6 +31,7 @@ import difflib
 import functools
 import inspect
 import math
+import numbers
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
@@ -173,6 +174,10 @@ def check_eval_seeds(seeds: Iterable[int], demo_seeds: Iterable[int] | None = No
     ...
     ValueError: evaluation seeds must be in [0, 100000) (demonstrations use seeds >= 100000); got [100000]
     """
+    seeds = list(seeds)
+    odd = [s for s in seeds if isinstance(s, bool) or not isinstance(s, numbers.Integral)]
+    if odd:  # int() truncated 2.7 and read True and "5" as seeds
+        raise ValueError(f"evaluation seeds must be ints, got {odd[:5]}")
     seeds = [int(s) for s in seeds]
     if not seeds:
         raise ValueError("need at least one evaluation seed")
@@ -382,7 +387,14 @@ def _run_episodes(env: EnvBase, actor, seeds: list[int], *, success_key: NestedK
             td, td_next = env.step_and_maybe_reset(td)
             nxt = td.get("next")
             reward = _flat(nxt, "reward", n).float().cpu()
-            score = reward if score_key is None else _flat(nxt, score_key, n).float().cpu()
+            if score_key is None:
+                score = reward
+            else:
+                score = _flat(nxt, score_key, n)
+                if score is None:
+                    raise KeyError(f"score_key {score_key!r} is not in the env's step output; it has "
+                                   f"{sorted(map(str, nxt.keys(include_nested=True, leaves_only=True)))}")
+                score = score.float().cpu()
             max_r = torch.maximum(max_r, reward)
             best = torch.maximum(best, score)
             total += reward
@@ -434,7 +446,9 @@ def evaluate_policy(policy, env_factory: EnvFactory, seeds: Iterable[int], *, n_
         n_action_steps: actions of each sampled chunk executed before re-planning (AWP only).
         max_steps: episode step limit.
         num_envs: envs stepped together (a batched policy call per step); seeds are dealt to them
-            round robin.
+            round robin. A stochastic policy's noise comes from one generator for the whole batch, so
+            with ``num_envs > 1`` a seed's episode (and the score) depends on ``num_envs`` and on which
+            slot it ran in; a deterministic actor's does not. Compare rows evaluated alike.
         num_steps: sampler (Euler) steps of an AdaWorldPolicy for this evaluation.
         parallel: ``ParallelEnv`` (one process per env) instead of ``SerialEnv`` when ``num_envs > 1``.
         success_key: boolean entry of the step output that marks success.
@@ -450,6 +464,11 @@ def evaluate_policy(policy, env_factory: EnvFactory, seeds: Iterable[int], *, n_
     seeds = check_eval_seeds(seeds, demo_seeds)
     if int(max_steps) < 1:
         raise ValueError(f"max_steps must be >= 1, got {max_steps}")
+    if isinstance(num_envs, bool) or not isinstance(num_envs, numbers.Integral) or num_envs < 1:
+        raise ValueError(f"num_envs must be an int >= 1, got {num_envs!r}")
+    if n_action_steps is not None and (isinstance(n_action_steps, bool)
+                                       or not isinstance(n_action_steps, numbers.Integral)):
+        raise ValueError(f"n_action_steps must be an int, got {n_action_steps!r}")
     if not callable(policy):
         raise TypeError(f"policy must be an AdaWorldPolicy or a callable actor, got {type(policy).__name__}")
     awp = _is_awp(policy)
@@ -763,8 +782,10 @@ def imagination_rollout(policy, env_factory: EnvFactory, seed: int, *, warmup_st
     """One planned chunk executed in a real env, with the real and the imagined future frames.
 
     From ``env_factory(seed)`` (observations with the policy's frame history), after
-    ``warmup_steps`` steps of the policy's own chunks, the policy samples a chunk (mode I), the
-    env executes all of it, and mode II imagines the future of that chunk from the same history.
+    ``warmup_steps`` steps of the policy's own chunks (a multiple of ``T_a``: whole chunks), the
+    policy samples a chunk (mode I), the env executes all of it, and mode II imagines the future of
+    that chunk from the same history. An episode that ends before the last future frame raises
+    ``RuntimeError`` (the env is not stepped past its end).
 
     Returns a tensordict ``[1]`` with the history, ``action`` ``[1, T_a, A]``, the real future
     frames ``("next", view)`` ``[1, T_f, 3, H, W]`` (every ``frame_stride``-th frame after the
@@ -774,6 +795,9 @@ def imagination_rollout(policy, env_factory: EnvFactory, seed: int, *, warmup_st
     if not _is_awp(policy):
         raise TypeError(f"imagination_rollout needs an AdaWorldPolicy, got {type(policy).__name__}")
     h = policy.horizons
+    if int(warmup_steps) < 0 or int(warmup_steps) % h.horizon:
+        raise ValueError(f"warmup_steps must be a non-negative multiple of the chunk length T_a = {h.horizon} "
+                         f"(whole chunks are executed), got {warmup_steps}")
     env = env_factory(int(seed))
     try:
         low, high = action_bounds(env)
@@ -788,6 +812,9 @@ def imagination_rollout(policy, env_factory: EnvFactory, seed: int, *, warmup_st
             for _ in range(int(warmup_steps) // h.horizon):  # whole chunks, executed open loop
                 for action in policy.act(td.clone(), num_steps=num_steps, generator=generator).get(policy.keys.action):
                     td = step(td, action)
+                    if bool(td.get("done").any()):  # stepping on would show frames from after the episode
+                        raise RuntimeError(f"the episode of seed {seed} ended during the {warmup_steps} warm-up steps; "
+                                           "use another seed or fewer warm-up steps")
             plan = policy.act(td.clone(), num_steps=num_steps, generator=generator).get(policy.keys.action)
             if low is not None:  # the executed chunk is what mode II imagines the future of
                 plan = plan.clamp(low, high)
@@ -798,6 +825,8 @@ def imagination_rollout(policy, env_factory: EnvFactory, seed: int, *, warmup_st
                 if (i + 1) % h.frame_stride == 0 and len(frames[policy.keys.views[0]]) < h.future_frames:
                     for view in policy.keys.views:
                         frames[view].append(td.get(view).reshape(-1, *td.get(view).shape[-3:])[-1])  # newest frame
+                if bool(td.get("done").any()):  # no frames from after the episode's end
+                    break
         got = len(frames[policy.keys.views[0]])
         if got < h.future_frames:
             raise RuntimeError(f"the episode ended after {got} of {h.future_frames} future frames; use another seed")

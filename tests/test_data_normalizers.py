@@ -131,3 +131,26 @@ def test_loaded_statistics_stay_on_the_module_device():
     cpu = Normalizers.from_spec(src.spec())
     cpu.load_state_dict(src.state_dict())
     assert torch.equal(cpu["force"].high, src["force"].high)
+
+
+def test_quantile_keeps_a_sparse_dimension_and_statistics_must_fit_the_values():
+    """A dimension non-zero in fewer steps than the quantiles reach (contact spikes) had equal quantiles
+    and normalised every value to 0; it falls back to its min/max. Statistics of D dims applied to values
+    of another last dim broadcast silently, and a normaliser never given statistics returned empty."""
+    import pytest
+    import torch
+
+    from awp_rl.data.normalizers import MinMaxNormalizer, QuantileNormalizer
+
+    data = torch.zeros(1000, 2)
+    data[:, 0] = torch.linspace(-1, 1, 1000)
+    data[::200, 1] = torch.tensor([24.0, 3.0, 8.0, 1.0, 12.0])  # 5 spikes in 1000 steps
+    norm = QuantileNormalizer.from_data(data)
+    assert norm.high[1] == 24.0 and norm.low[1] == 0.0
+    spikes = norm.unnormalize(norm.normalize(data[::200]))
+    torch.testing.assert_close(spikes[:, 1], data[::200, 1])
+    assert norm.high[0] < 1.0  # a dense dimension keeps its quantiles
+    with pytest.raises(ValueError, match="statistics of 2 dimensions"):
+        norm.normalize(torch.zeros(4, 1))
+    with pytest.raises(RuntimeError, match="no statistics"):
+        MinMaxNormalizer().normalize(torch.zeros(4, 1))

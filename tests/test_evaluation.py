@@ -3,6 +3,7 @@ import importlib.util
 import json
 from types import SimpleNamespace
 
+import numpy as np
 import pytest
 import torch
 from tensordict.nn import TensorDictModuleBase
@@ -204,6 +205,42 @@ def test_imagination_rollout_pairs_real_and_imagined_frames():
     assert torch.equal(torch.stack(real[:h.future_frames]), window["next", "pixels"][0])
     warm = imagination_rollout(policy, _pixel_env, 4, warmup_steps=h.horizon, num_steps=2)
     assert not torch.equal(warm["pixels"], window["pixels"])  # the warm-up chunk moved the scene on
+
+
+def test_imagination_rollout_stops_at_the_episodes_end():
+    """An episode that ends before the future frames are in raises (the env was stepped on past its end
+    and frames from after it came back as the real future); warm-up steps are whole chunks."""
+    from awp_rl.evaluation import imagination_rollout
+
+    policy = _tiny_policy()
+    h = policy.horizons
+    short = lambda seed: make_pusht_env(image_size=32, history=2, seed=seed, max_steps=3)  # noqa: E731
+    with pytest.raises(RuntimeError, match="episode ended after"):
+        imagination_rollout(policy, short, 4, num_steps=2)
+    with pytest.raises(RuntimeError, match="ended during the 8 warm-up steps"):
+        imagination_rollout(policy, short, 4, warmup_steps=h.horizon, num_steps=2)
+    with pytest.raises(ValueError, match="multiple of the chunk length"):
+        imagination_rollout(policy, _pixel_env, 4, warmup_steps=h.horizon - 1, num_steps=2)
+
+
+def test_evaluation_arguments_are_checked_not_truncated():
+    """Seeds 2.7 / True / "5" were truncated or read as ints; num_envs 0 or -4 ran as 1 and were recorded
+    as given; n_action_steps 2.5 ran as 2; a score_key missing from the step output gave an AttributeError."""
+    from awp_rl.evaluation import check_eval_seeds, evaluate_policy
+
+    for bad in ([2.7], [True], ["5"]):
+        with pytest.raises(ValueError, match="seeds must be ints"):
+            check_eval_seeds(bad)
+    assert check_eval_seeds([np.int64(3)]) == [3]
+    policy = _tiny_policy()
+    kwargs = dict(n_action_steps=4, max_steps=2)
+    for num_envs in (0, -4, 1.5):
+        with pytest.raises(ValueError, match="num_envs must be an int >= 1"):
+            evaluate_policy(policy, _pixel_env, [1], num_envs=num_envs, **kwargs)
+    with pytest.raises(ValueError, match="n_action_steps must be an int"):
+        evaluate_policy(policy, _pixel_env, [1], n_action_steps=2.5, max_steps=2)
+    with pytest.raises(KeyError, match="score_key 'scor' is not in the env's step output"):
+        evaluate_policy(policy, _pixel_env, [1], score_key="scor", **kwargs)
 
 
 def test_adaol_rows_come_from_the_protocol_and_leave_the_policy_untouched(tmp_path):

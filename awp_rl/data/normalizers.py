@@ -78,13 +78,22 @@ class _AffineNormalizer(nn.Module):
         degenerate = span < _EPS
         return torch.where(degenerate, torch.ones_like(span), span), degenerate
 
+    def _check(self, x: torch.Tensor) -> None:
+        if self.low.numel() == 0:
+            raise RuntimeError(f"{type(self).__name__}: no statistics (built without data and never loaded)")
+        if self.low.numel() > 1 and x.shape[-1:] != self.low.shape[-1:]:  # would broadcast silently
+            raise ValueError(f"{type(self).__name__}: statistics of {self.low.shape[-1]} dimensions for values of "
+                             f"shape {tuple(x.shape)} (last dim {x.shape[-1] if x.dim() else '-'})")
+
     def normalize(self, x: torch.Tensor) -> torch.Tensor:
+        self._check(x)
         span, degenerate = self._range
         y = (x - self.low) / span * 2 - 1
         y = torch.where(degenerate, torch.zeros_like(y), y)
         return y.clamp(-1, 1) if self.clip else y
 
     def unnormalize(self, y: torch.Tensor) -> torch.Tensor:
+        self._check(y)
         span, degenerate = self._range
         x = (y + 1) / 2 * span + self.low
         return torch.where(degenerate, (self.low + self.high) / 2 + torch.zeros_like(x), x)
@@ -114,7 +123,8 @@ class MinMaxNormalizer(_AffineNormalizer):
 
 
 class QuantileNormalizer(_AffineNormalizer):
-    """Maps each dimension's ``q_low``/``q_high`` quantiles (default 1st/99th percentile) to [-1, 1].
+    """Maps each dimension's ``q_low``/``q_high`` quantiles (default 1st/99th percentile) to [-1, 1]
+    (a dimension whose quantiles coincide but whose values do not — sparse spikes — by its min/max).
 
     Args:
         low, high: the quantile values per dimension.
@@ -133,7 +143,12 @@ class QuantileNormalizer(_AffineNormalizer):
         if not 0.0 <= q_low < q_high <= 1.0:
             raise ValueError(f"need 0 <= q_low < q_high <= 1, got q_low={q_low}, q_high={q_high}")
         flat = _flat(data)
-        return cls(_quantile(flat, q_low), _quantile(flat, q_high), clip=clip)
+        low, high = _quantile(flat, q_low), _quantile(flat, q_high)
+        # a sparse dimension (non-zero in fewer steps than the quantiles reach, e.g. a contact force)
+        # has equal quantiles: it falls back to its min / max instead of mapping every value to 0
+        sparse = (high - low < _EPS) & (flat.amax(0) - flat.amin(0) >= _EPS)
+        low, high = torch.where(sparse, flat.amin(0), low), torch.where(sparse, flat.amax(0), high)
+        return cls(low, high, clip=clip)
 
 
 class IdentityNormalizer(nn.Module):

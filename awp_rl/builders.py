@@ -926,7 +926,7 @@ def run_recipe(cfg: Any) -> dict[str, Any]:
     import torch.distributed as dist
 
     from awp_rl.results import results_table
-    from awp_rl.training import LAST_CHECKPOINT, _truncate_csv_logs, init_distributed, make_logger
+    from awp_rl.training import LAST_CHECKPOINT, truncate_csv_logs, init_distributed, make_logger
 
     cfg = as_config(cfg)
     t_start = time.perf_counter()
@@ -964,7 +964,7 @@ def run_recipe(cfg: Any) -> dict[str, Any]:
         # interrupted fresh run resumed later would continue the old weights on this run's data)
         last.unlink(missing_ok=True)
     if info.is_main:  # a fresh run's loss curve starts empty; a resumed one keeps the rows up to its step
-        _truncate_csv_logs(logger, trainer.step)
+        truncate_csv_logs(logger, trainer.step)
     t = time.perf_counter()
     summary = trainer.train()
     timings["train_s"] = time.perf_counter() - t

@@ -39,7 +39,7 @@ from tqdm.auto import tqdm
 from awp_rl.checkpoint import atomic_torch_save, load_checkpoint, read_checkpoint, save_checkpoint
 
 __all__ = ["DistInfo", "init_distributed", "Trainer", "TrainSummary", "ema_with_warmup", "train_tokenizer",
-           "fit_tokenizer", "make_logger", "LAST_CHECKPOINT"]
+           "fit_tokenizer", "require_training_steps", "make_logger", "truncate_csv_logs", "LAST_CHECKPOINT"]
 
 LAST_CHECKPOINT = "last.pt"
 
@@ -464,7 +464,7 @@ class Trainer:
             _reseed_generator(self.sampler, lambda gen: hash((gen.initial_seed(), state["step"], rank, 1)) % 2**63)
             _reseed_generator(self.loss_module, lambda gen: hash((gen.initial_seed(), state["step"], rank, 2)) % 2**63)
         self.step = int(state["step"])
-        _truncate_csv_logs(self.logger, self.step)
+        truncate_csv_logs(self.logger, self.step)
         return True
 
 
@@ -475,8 +475,8 @@ def _reseed_generator(owner, seed) -> None:
         gen.manual_seed(seed(gen))
 
 
-def _truncate_csv_logs(logger, step: int) -> None:
-    """Drop CSV log rows after ``step`` (logged after the checkpoint a run resumes from)."""
+def truncate_csv_logs(logger, step: int) -> None:
+    """Drop CSV log rows after ``step``: those logged after the checkpoint a run resumes from (``0``: a fresh run's)."""
     from torchrl.record.loggers.csv import CSVLogger
 
     if not isinstance(logger, CSVLogger):

@@ -39,7 +39,7 @@ from torchrl.envs import UnsqueezeTransform
 
 from awp_rl.builders import (make_loss, make_normalizers, make_optimizer, make_sampler, make_scheduler,
                              make_tokenizer, output_dir)
-from awp_rl.training import LAST_CHECKPOINT, Trainer, _truncate_csv_logs, fit_tokenizer, make_logger
+from awp_rl.training import LAST_CHECKPOINT, Trainer, truncate_csv_logs, fit_tokenizer, make_logger
 
 VIEWS = ("pixels", "pixels_wrist")
 LIBERO_INSTALL = ("git clone https://github.com/Lifelong-Robot-Learning/LIBERO && pip install -e LIBERO "
@@ -466,7 +466,7 @@ def main(cfg: DictConfig) -> None:
             print(f"[train] resumed at step {trainer.step}", flush=True)
     else:  # a fresh run: the old checkpoint goes now (an interrupted fresh run must not resume it later)
         path.unlink(missing_ok=True)
-    _truncate_csv_logs(logger, trainer.step)  # a fresh run's loss curve starts empty
+    truncate_csv_logs(logger, trainer.step)  # a fresh run's loss curve starts empty
     summary = trainer.train()  # writes the checkpoint when it trained (or there is none)
     print(f"[train] {summary.steps} steps in {summary.seconds:.0f}s ({summary.samples_per_second:.1f} samples/s), "
           f"final loss {summary.final_loss:.4f}; checkpoint {path}", flush=True)

@@ -38,10 +38,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
-
-# mujoco fixes its GL backend when first imported, and `import torchrl.envs` imports it: headless
-# EGL must be chosen before that (the contact task renders offscreen)
-os.environ.setdefault("MUJOCO_GL", "egl")
 from functools import partial
 from pathlib import Path
 from typing import Any, Callable, Mapping
@@ -604,7 +600,7 @@ def make_trainer(cfg: Any, policy, storage, *, dist_info=None, logger=None, loss
 
 def run_request(cfg: Any) -> dict[str, Any]:
     """What a recipe checkpoint is trained on, by config field: the dataset request (``data.path``
-    when given, ``data.n_episodes``, ``data.first_seed``, the env options of :func:`_env_kwargs`,
+    when it is not the run's own ``<output_dir>/demos``, ``data.n_episodes``, ``data.first_seed``, the env options of :func:`_env_kwargs`,
     the expert's non-default settings) and ``seed``. :func:`make_trainer` records it in every
     checkpoint; a ``resume=true`` run of another request is refused (:func:`check_resume`).
 
@@ -614,8 +610,9 @@ def run_request(cfg: Any) -> dict[str, Any]:
     from awp_rl.envs.pusht_expert import DEMO_SEED_OFFSET
 
     cfg = as_config(cfg)
-    path = _get(cfg, "data.path", None)
-    request = {"env.name": _task(cfg), "data.path": None if path is None else str(Path(path).resolve()),
+    path = _dataset_path(cfg)
+    own = Path(_get(cfg, "output_dir", "outputs")) / "demos"  # the run's own demos: a moved run folder still resumes
+    request = {"env.name": _task(cfg), "data.path": None if path.resolve() == own.resolve() else str(path.resolve()),
                "data.n_episodes": int(_get(cfg, "data.n_episodes", 40)),
                "data.first_seed": int(_get(cfg, "data.first_seed", DEMO_SEED_OFFSET)),
                **{f"env.{k}": v for k, v in _env_kwargs(cfg).items()},

@@ -165,3 +165,18 @@ def test_stream_config_still_accepts_valid_values():
     for name in PRESETS:
         sizes = preset(name)
         assert sizes.world_model is not None and sizes.action_expert is not None
+
+
+def test_stream_config_takes_numpy_ints_as_plain_ints():
+    """A numpy int for a scalar size was refused (tuples took them); it is stored as a plain int, so the
+    config stays JSON-serialisable for checkpoints."""
+    import json
+    from dataclasses import asdict, replace
+
+    import numpy as np
+
+    from awp_rl.modules.config import preset
+
+    cfg = replace(preset("tiny").world_model, dim=np.int64(64), state_dim=np.int32(2))
+    assert type(cfg.dim) is int and type(cfg.state_dim) is int
+    json.dumps(asdict(cfg))

@@ -78,6 +78,9 @@ class TestSpecs:
             with pytest.raises(ValueError, match="non-negative int"):
                 env.set_seed(bad)
         assert "pixels_layers" in make_pusht_env(image_size=16, render_layers=True).reset().keys()
+        for shift in ("texture", "color"):  # shifts that need the layers themselves: the caller's are kept
+            assert "pixels_layers" in make_pusht_env(image_size=16, shift=shift, render_layers=True).reset().keys()
+            assert "pixels_layers" not in make_pusht_env(image_size=16, shift=shift).reset().keys()
 
     def test_out_of_range_actions_are_clipped_to_the_spec(self):
         """gym-pusht takes any target: one outside [0, 512] drove the agent through the walls (and far

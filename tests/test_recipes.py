@@ -583,3 +583,14 @@ def test_resume_refuses_another_seed_or_a_checkpoint_past_train_steps(tmp_path):
     # another dataset request recorded in the checkpoint (demos shared through data.path) is named too
     request = builders.run_request(_pusht_cfg(tmp_path, "data.n_episodes=4"))
     assert request["data.n_episodes"] == 4 and request != extra["run_request"]
+
+
+def test_run_request_records_a_dataset_path_only_outside_the_run_folder(tmp_path):
+    """The recipes' default data.path is the run's own <output_dir>/demos: recorded as such it made a moved
+    run folder unresumable; a shared dataset elsewhere is recorded (resolved)."""
+    from awp_rl import builders
+
+    own = {"env": {"name": "pusht"}, "output_dir": str(tmp_path / "run"), "data": {"path": str(tmp_path / "run" / "demos")}}
+    assert builders.run_request(own)["data.path"] is None
+    shared = {**own, "data": {"path": str(tmp_path / "shared")}}
+    assert builders.run_request(shared)["data.path"] == str((tmp_path / "shared").resolve())

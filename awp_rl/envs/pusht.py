@@ -12,9 +12,9 @@ What this module exposes:
   pixel, drawn by a second render of the same scene with label colours and resized exactly like the
   image (the shifts of :mod:`awp_rl.envs.shifts` read it). Steps add ``reward`` = clip(coverage /
   0.95, 0, 1) and ``done``/``terminated`` (success); ``truncated`` comes from ``StepCounter``.
-  Actions are float32 ``[2]`` target positions in [0, 512]. ``set_seed(s)`` makes the next reset
-  seed gym-pusht with ``s``; later resets continue its generator, so a seed and a sequence of
-  actions reproduce every pixel.
+  Actions are float32 ``[2]`` target positions, clipped to [0, 512] (gym-pusht itself does not
+  clip). ``set_seed(s)`` (or ``reset(seed=s)``) makes that reset seed gym-pusht with ``s``; later
+  resets continue its generator, so a seed and a sequence of actions reproduce every pixel.
 - :func:`make_pusht_env` — the base env plus the transform stack (shift, frame history, step
   counter); :func:`make_shift` builds one shift of :mod:`awp_rl.envs.shifts` by name.
 - :class:`LayerRenderer` — the label render behind ``pixels_layers``.
@@ -478,10 +478,11 @@ def make_pusht_env(
         raise ValueError(f"shift={shift!r} needs 'pixels' in obs_keys, got {obs_keys}")
     shifts = [make_shift(name, shift_strength) for name in names]  # seed=None: follow the env seed
     needs_layers = any(getattr(t, "needs_layers", False) for t in shifts)
-    base = PushTEnv(image_size=image_size, obs_keys=obs_keys, render_layers=needs_layers or kw.pop("render_layers", False),
+    want_layers = bool(kw.pop("render_layers", False))  # the caller's own: kept in the output
+    base = PushTEnv(image_size=image_size, obs_keys=obs_keys, render_layers=needs_layers or want_layers,
                     device=device, **kw)
     transforms: list[Transform] = list(shifts)
-    if needs_layers:
+    if needs_layers and not want_layers:
         transforms.append(ExcludeTransform("pixels_layers"))
     if history > 1:
         for key in obs_keys:

@@ -72,11 +72,13 @@ class StreamConfig:
     def __post_init__(self) -> None:
         for name in ("dim", "depth", "num_heads", "head_dim", "adaln_lora_dim", "in_channels", "max_len", "max_views"):
             value = getattr(self, name)
-            _check(isinstance(value, int) and _positive_int(value), f"StreamConfig.{name} must be a positive int, got {value!r}")
+            _check(_positive_int(value), f"StreamConfig.{name} must be a positive int, got {value!r}")
+            object.__setattr__(self, name, int(value))  # numpy ints: plain ints in config() / checkpoints
         for name in ("out_channels", "text_dim", "state_dim", "text_pool_dim"):
             value = getattr(self, name)
-            _check(value is None or (isinstance(value, int) and _positive_int(value)),
+            _check(value is None or _positive_int(value),
                    f"StreamConfig.{name} must be a positive int or None (off), got {value!r}")
+            object.__setattr__(self, name, None if value is None else int(value))
         _check(isinstance(self.timestep_scale, (int, float)) and not isinstance(self.timestep_scale, bool)
                and math.isfinite(self.timestep_scale) and self.timestep_scale > 0,
                f"StreamConfig.timestep_scale must be a finite number > 0, got {self.timestep_scale!r}")

@@ -9,7 +9,7 @@ name: main
 seed: 0
 output_dir: outputs/contact/${name}
 results_dir: results/contact
-resume: false
+resume: false              # true: continue <output_dir>/checkpoints/last.pt (same data and seed); false: a fresh run deletes it and the CSV logs first
 num_threads: 1
 device: cpu
 

@@ -9,7 +9,7 @@ name: main                 # run name: outputs/pusht/<name>/ (demos, checkpoints
 seed: 0
 output_dir: outputs/pusht/${name}
 results_dir: results/pusht
-resume: false              # continue from <output_dir>/checkpoints/last.pt (and reuse demos / tokenizer)
+resume: false              # true: continue <output_dir>/checkpoints/last.pt (same data and seed); false: a fresh run deletes it and the CSV logs first
 num_threads: 1             # torch intra-op threads (tiny models on a shared 2-core machine: 1 is fastest)
 device: cpu                # cpu | cuda | auto
 

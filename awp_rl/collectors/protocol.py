@@ -3,8 +3,9 @@ pre-trained weights, trials 1..adapt_trials adapt online, the rest run frozen.
 
 One trial = one episode from ``env_factory(seed)``: the chunk actor plans every ``n_action_steps``
 steps (each action clamped to the env's action spec before it is executed, as in
-:func:`awp_rl.evaluation.evaluate_policy`); after each executed chunk the steps go to :meth:`AdaOLHook.observe` (adapting trials update
-the adapters on every completed transition, frozen trials only measure the discrepancy). The trial
+:func:`awp_rl.evaluation.evaluate_policy`); after each executed chunk the steps go to
+:meth:`AdaOLHook.observe` (adapting trials update the adapters on every completed transition,
+frozen trials only measure the discrepancy). The trial
 stops at the env's ``done`` or after ``max_steps``. Per-trial records match what
 :func:`awp_rl.results.plot_adaol_trials` reads (``trial``, ``adapt``, ``score``, ``discrepancy``)::
 

@@ -11,6 +11,8 @@ import numbers
 from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any
 
+from awp_rl._checks import is_int
+
 
 def _check(cond: bool, msg: str) -> None:
     if not cond:
@@ -18,8 +20,8 @@ def _check(cond: bool, msg: str) -> None:
 
 
 def _positive_int(value: Any) -> bool:
-    """An int > 0 (numpy ints too), not a bool (``True`` is an int to Python) nor a float (would be truncated)."""
-    return isinstance(value, numbers.Integral) and not isinstance(value, bool) and value > 0
+    """An int > 0 (see :func:`awp_rl._checks.is_int`)."""
+    return is_int(value) and value > 0
 
 
 @dataclass(frozen=True)

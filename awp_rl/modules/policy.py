@@ -16,7 +16,6 @@ Every token carries a mask (1 known, 0 target). Known tokens enter clean at flow
 """
 from __future__ import annotations
 
-import numbers
 import warnings
 from dataclasses import asdict, dataclass, field
 from typing import Any
@@ -26,6 +25,7 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
+from awp_rl._checks import is_int
 from awp_rl.modules.action_expert import ActionExpert
 from awp_rl.modules.config import Horizons, StreamConfig
 from awp_rl.modules.force_predictor import ForcePredictor
@@ -137,7 +137,7 @@ class AdaWorldPolicy(TensorDictModuleBase):
             raise ValueError("AdaWorldPolicy needs at least one stream (world_model, action_expert, force_predictor)")
         if fusion not in FUSIONS:
             raise ValueError(f"AdaWorldPolicy: unknown fusion {fusion!r}; expected one of {FUSIONS}")
-        if isinstance(num_steps, bool) or not isinstance(num_steps, numbers.Integral) or num_steps < 1:
+        if not is_int(num_steps) or num_steps < 1:
             raise ValueError(f"AdaWorldPolicy: num_steps must be an int >= 1, got {num_steps!r}")
         if not 0.0 <= float(t_known) < 1.0:  # NaN fails too
             raise ValueError(f"AdaWorldPolicy: t_known (the flow time of the known tokens) must be in [0, 1), got {t_known!r}")

@@ -6,10 +6,11 @@ entries are the inputs, bit for bit.
 """
 from __future__ import annotations
 
-import numbers
 from typing import Callable
 
 import torch
+
+from awp_rl._checks import is_int
 
 Flow = dict[str, tuple[torch.Tensor, torch.Tensor]]  # name -> (x, mask); mask 1 = known
 
@@ -55,7 +56,7 @@ def euler_sample(velocity: Callable[[Flow, torch.Tensor], dict[str, torch.Tensor
         >>> out["a"][0, 0].item(), out["a"][0, 1].item()
         (1.0, 0.0)
     """
-    if isinstance(num_steps, bool) or not isinstance(num_steps, numbers.Integral) or num_steps < 1:
+    if not is_int(num_steps) or num_steps < 1:
         raise ValueError(f"num_steps must be an int >= 1, got {num_steps!r}")
     known = {name: (x, mask) for name, (x, mask) in flow.items()}
     state = noise_targets(flow, generator)

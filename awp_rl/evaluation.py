@@ -31,7 +31,6 @@ import difflib
 import functools
 import inspect
 import math
-import numbers
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import asdict, dataclass, field
@@ -43,6 +42,8 @@ from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torchrl.data import Composite, Unbounded
 from torchrl.envs import Compose, EnvBase, InitTracker, ParallelEnv, SerialEnv, StepCounter, Transform, TransformedEnv
+
+from awp_rl._checks import is_int
 
 __all__ = [
     "DEMO_SEED_OFFSET",
@@ -56,6 +57,7 @@ __all__ = [
     "EvalSeeds",
     "RandomActor",
     "action_bounds",
+    "clamp_action",
     "check_eval_seeds",
     "evaluate_policy",
     "evaluate_random",
@@ -175,7 +177,7 @@ def check_eval_seeds(seeds: Iterable[int], demo_seeds: Iterable[int] | None = No
     ValueError: evaluation seeds must be in [0, 100000) (demonstrations use seeds >= 100000); got [100000]
     """
     seeds = list(seeds)
-    odd = [s for s in seeds if isinstance(s, bool) or not isinstance(s, numbers.Integral)]
+    odd = [s for s in seeds if not is_int(s)]
     if odd:  # int() truncated 2.7 and read True and "5" as seeds
         raise ValueError(f"evaluation seeds must be ints, got {odd[:5]}")
     seeds = [int(s) for s in seeds]
@@ -358,11 +360,27 @@ def action_bounds(env: EnvBase) -> tuple[torch.Tensor | None, torch.Tensor | Non
     return (low, high) if low is not None and high is not None else (None, None)
 
 
+def clamp_action(td: TensorDictBase, key: NestedKey, low: torch.Tensor | None, high: torch.Tensor | None) -> TensorDictBase:
+    """``td`` with its action ``key`` clamped to :func:`action_bounds`' ``(low, high)`` (as is, unbounded)."""
+    if low is not None:
+        td.set(key, td.get(key).clamp(low.to(td.device), high.to(td.device)))
+    return td
+
+
 def _flat(td: TensorDictBase, key: NestedKey, n: int, default=None) -> torch.Tensor | None:
     value = td.get(key, None)
     if value is None:
         return default
     return value.reshape(n, -1)[:, -1]  # one value per slot (a frame history keeps the newest last)
+
+
+def _required(td: TensorDictBase, key: NestedKey, n: int, what: str) -> torch.Tensor:
+    """:func:`_flat` of an entry the caller named (``what``): a KeyError listing the step's keys if absent."""
+    value = _flat(td, key, n)
+    if value is None:
+        raise KeyError(f"{what} {key!r} is not in the env's step output; it has "
+                       f"{sorted(map(str, td.keys(include_nested=True, leaves_only=True)))}")
+    return value
 
 
 def _run_episodes(env: EnvBase, actor, seeds: list[int], *, success_key: NestedKey, score_key: NestedKey | None,
@@ -381,29 +399,16 @@ def _run_episodes(env: EnvBase, actor, seeds: list[int], *, success_key: NestedK
     td = env.reset()
     with torch.no_grad():
         while len(records) < len(wanted):
-            td = actor(td)
-            if low is not None:
-                td.set(action_key, td.get(action_key).clamp(low.to(td.device), high.to(td.device)))
+            td = clamp_action(actor(td), action_key, low, high)
             td, td_next = env.step_and_maybe_reset(td)
             nxt = td.get("next")
             reward = _flat(nxt, "reward", n).float().cpu()
-            if score_key is None:
-                score = reward
-            else:
-                score = _flat(nxt, score_key, n)
-                if score is None:
-                    raise KeyError(f"score_key {score_key!r} is not in the env's step output; it has "
-                                   f"{sorted(map(str, nxt.keys(include_nested=True, leaves_only=True)))}")
-                score = score.float().cpu()
+            score = reward if score_key is None else _required(nxt, score_key, n, "score_key").float().cpu()
             max_r = torch.maximum(max_r, reward)
             best = torch.maximum(best, score)
             total += reward
             steps += 1
-            flag = _flat(nxt, success_key, n)
-            if flag is None:
-                raise KeyError(f"success_key {success_key!r} is not in the env's step output; it has "
-                               f"{sorted(map(str, nxt.keys(include_nested=True, leaves_only=True)))}")
-            success |= flag.bool().cpu()
+            success |= _required(nxt, success_key, n, "success_key").bool().cpu()
             seed = _flat(nxt, "eval_seed", n).cpu()
             done = _flat(nxt, "done", n).bool().cpu()
             for i in torch.nonzero(done).flatten().tolist():
@@ -464,10 +469,9 @@ def evaluate_policy(policy, env_factory: EnvFactory, seeds: Iterable[int], *, n_
     seeds = check_eval_seeds(seeds, demo_seeds)
     if int(max_steps) < 1:
         raise ValueError(f"max_steps must be >= 1, got {max_steps}")
-    if isinstance(num_envs, bool) or not isinstance(num_envs, numbers.Integral) or num_envs < 1:
+    if not is_int(num_envs) or num_envs < 1:
         raise ValueError(f"num_envs must be an int >= 1, got {num_envs!r}")
-    if n_action_steps is not None and (isinstance(n_action_steps, bool)
-                                       or not isinstance(n_action_steps, numbers.Integral)):
+    if n_action_steps is not None and not is_int(n_action_steps):
         raise ValueError(f"n_action_steps must be an int, got {n_action_steps!r}")
     if not callable(policy):
         raise TypeError(f"policy must be an AdaWorldPolicy or a callable actor, got {type(policy).__name__}")

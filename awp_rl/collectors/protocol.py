@@ -34,7 +34,7 @@ from torchrl.envs.utils import step_mdp
 
 from awp_rl.collectors.actor import add_init_tracker, make_chunk_actor
 from awp_rl.collectors.adaol import AdaOLHook
-from awp_rl.evaluation import action_bounds
+from awp_rl.evaluation import action_bounds, clamp_action
 from awp_rl.modules.lora import has_lora, remove_lora
 from awp_rl.modules.policy import AdaWorldPolicy
 
@@ -161,10 +161,7 @@ def _run_trial(env: EnvBase, actor, hook: AdaOLHook, n_action_steps: int, max_st
     score, best, total, success, steps = -math.inf, -math.inf, 0.0, False, 0
     start = len(hook.history)
     for _ in range(max_steps):
-        td = actor(td)
-        if low is not None:  # the executed (clamped) action is also what the hook learns from
-            td.set(action_key, td.get(action_key).clamp(low.to(td.device), high.to(td.device)))
-        td = env.step(td)
+        td = env.step(clamp_action(actor(td), action_key, low, high))  # the hook learns from the executed action
         steps += 1
         reward = float(td.get(("next", reward_key)).sum())
         value = reward if score_key is None else float(td.get(("next", score_key)).float().max())

@@ -52,7 +52,7 @@ __all__ = [
     "make_normalizers", "make_sampler", "make_tokenizer", "make_policy", "make_loss", "make_optimizer",
     "make_scheduler", "ConstantThenLinear", "make_trainer", "make_trained_tokenizer", "make_domains", "eval_seeds",
     "make_diffusion_baseline", "make_methods", "run_evaluation", "write_report", "eval_partial_path", "output_dir",
-    "run_recipe", "run_request", "check_resume",
+    "run_recipe", "run_request", "check_resume", "refuse_past_steps",
 ]
 
 TASKS = ("pusht", "contact")
@@ -641,10 +641,16 @@ def check_resume(cfg: Any, path: str | os.PathLike) -> None:
             raise ValueError(f"resume=true: {path} was trained with other data or seed ({'; '.join(diffs)}); resume "
                              "with the checkpoint's settings, or train afresh (resume=false, which replaces the "
                              "checkpoint) or in another output_dir")
-    steps, step = int(_get(cfg, "train.steps", 1000)), extra.get("step")
+    refuse_past_steps(extra, int(_get(cfg, "train.steps", 1000)), path)
+
+
+def refuse_past_steps(extra: Mapping[str, Any], steps: int, path: Path, flag: str = "resume") -> None:
+    """A checkpoint (its ``extra``) at a step past ``train.steps`` is not resumed (ValueError): the run
+    would train nothing and report the later checkpoint as this run's. ``flag``: the config's switch."""
+    step = extra.get("step")
     if step is not None and int(step) > steps:
-        raise ValueError(f"resume=true: the checkpoint at step {int(step)} ({path}) is past train.steps={steps}: "
-                         f"set train.steps >= {int(step)} (or train afresh with resume=false, or in another output_dir)")
+        raise ValueError(f"{flag}=true: the checkpoint at step {int(step)} ({path}) is past train.steps={steps}: "
+                         f"set train.steps >= {int(step)} (or train afresh with {flag}=false, or in another output_dir)")
 
 
 # ------------------------------------------------------------------------------------- evaluation

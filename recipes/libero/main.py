@@ -38,8 +38,8 @@ from torchrl.envs import CatFrames, Compose, ObservationTransform, RenameTransfo
 from torchrl.envs import UnsqueezeTransform
 
 from awp_rl.builders import (make_loss, make_normalizers, make_optimizer, make_sampler, make_scheduler,
-                             make_tokenizer, output_dir)
-from awp_rl.training import LAST_CHECKPOINT, Trainer, truncate_csv_logs, fit_tokenizer, make_logger
+                             make_tokenizer, output_dir, refuse_past_steps)
+from awp_rl.training import LAST_CHECKPOINT, Trainer, fit_tokenizer, make_logger, truncate_csv_logs
 
 VIEWS = ("pixels", "pixels_wrist")
 LIBERO_INSTALL = ("git clone https://github.com/Lifelong-Robot-Learning/LIBERO && pip install -e LIBERO "
@@ -407,10 +407,7 @@ def check_resume(cfg: DictConfig, path: Path) -> None:
             raise ValueError(f"train.resume=true: {path} was trained with another configuration ({'; '.join(diffs)}); "
                              "use another output_dir for this run, or train afresh with train.resume=false "
                              "(which replaces the checkpoint)")
-    step, steps = extra.get("step"), int(cfg.train.steps)
-    if step is not None and int(step) > steps:
-        raise ValueError(f"train.resume=true: the checkpoint at step {int(step)} ({path}) is past train.steps={steps}: "
-                         f"set train.steps >= {int(step)}, or use another output_dir, or train.resume=false")
+    refuse_past_steps(extra, int(cfg.train.steps), path, flag="train.resume")
 
 
 def _env_for_seed(cfg, task_id, text, seed):

@@ -113,6 +113,23 @@ def flag(cfg: DictConfig, key: str, default: bool) -> bool:
     raise ValueError(f"{key}={value!r}: expected true or false")
 
 
+# sections whose options are passed on by name (checked by check_options): config.yaml lists some of them
+OPEN_SECTIONS = ("tokenizer", "loss", "eval.adaol.hook", "baselines.diffusion_actor")
+
+
+def check_config(cfg: Any, base: str | os.PathLike | Mapping) -> None:
+    """A recipe's composed config against its ``config.yaml`` (``base``): a key it lacks (a misspelt
+    one in a preset file or a ``+`` override, which hydra merges silently) or a value of another kind
+    than the default (``eval.domains=texture``, a string where a list goes) is refused by name. The
+    :data:`OPEN_SECTIONS` take options ``config.yaml`` does not list; :func:`check_options` checks them.
+    The recipes' ``main.py`` call it first; :func:`run_recipe` does not (a programmatic config need
+    not carry every field).
+    """
+    from awp_rl._schema import check_config as _check
+
+    _check(cfg, base, free=OPEN_SECTIONS)
+
+
 _ABSENT = object()
 
 
@@ -398,8 +415,14 @@ def make_tokenizer(cfg: Any):
     """
     from awp_rl.modules.tokenizers import make_tokenizer as _make
 
-    cfg = as_config(cfg)
+    return _make(_tokenizer_kwargs(as_config(cfg)))
+
+
+def _tokenizer_kwargs(cfg: DictConfig) -> dict[str, Any]:
+    """``cfg.tokenizer`` without ``train`` and the other kinds' options; an option no kind takes refused."""
     tok = _plain(_get(cfg, "tokenizer", {"kind": "pixel_patch", "patch": 8}))
+    if not isinstance(tok, Mapping):
+        raise ValueError(f"tokenizer={tok!r}: expected a section (kind: ..., and its options)")
     tok = {k: v for k, v in tok.items() if k != "train"}
     options = _tokenizer_options()
     own = options.get(tok.get("kind"))
@@ -410,7 +433,7 @@ def make_tokenizer(cfg: Any):
         if unknown and tok["kind"] != "wan_vae":  # make_tokenizer names the Wan VAE's own
             raise ValueError(f"tokenizer.kind={tok['kind']}: unknown option(s) {unknown} in the tokenizer section; "
                              f"{tok['kind']} takes {list(own)}")
-    return _make(tok)
+    return tok
 
 
 def make_trained_tokenizer(cfg: Any, storage, *, dist_info=None, progress: bool = True):
@@ -431,7 +454,7 @@ def make_trained_tokenizer(cfg: Any, storage, *, dist_info=None, progress: bool 
         torch.random.default_generator.manual_seed(int(_get(cfg, "seed", 0)))  # CPU only, as fork_rng restores
         tokenizer = make_tokenizer(cfg)
     train_options = _plain(_get(cfg, "tokenizer.train", {})) or {}
-    _refuse_unknown_options("tokenizer.train", train_options, ("steps", "batch_size", "lr"))
+    _refuse_unknown_options("tokenizer.train", train_options, _TOKENIZER_TRAIN_OPTIONS)
     steps = int(_get(cfg, "tokenizer.train.steps", 0))
     if not getattr(tokenizer, "trainable", False):
         return tokenizer
@@ -459,6 +482,68 @@ def _refuse_unknown_options(section: str, options: Mapping, known: Sequence[str]
         raise ValueError(f"{section}: unknown option(s) {unknown}; expected {sorted(known)}")
 
 
+def _keyword_names(fn: Callable, skip: Sequence[str] = ("self",)) -> tuple[str, ...] | None:
+    """The keyword arguments ``fn`` takes (``None`` when it takes ``**kwargs``: any name)."""
+    import inspect
+
+    params = inspect.signature(fn).parameters.values()
+    if any(p.kind is p.VAR_KEYWORD for p in params):
+        return None
+    return tuple(p.name for p in params if p.name not in skip and p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY))
+
+
+def _refuse_unknown_kwargs(section: str, options: Any, fn: Callable, skip: Sequence[str] = ("self",)) -> None:
+    if not isinstance(options, Mapping):
+        raise ValueError(f"{section}={options!r}: expected a section of {getattr(fn, '__qualname__', fn)} arguments")
+    known = _keyword_names(fn, skip)
+    if known is not None:
+        _refuse_unknown_options(section, options, known)
+
+
+_TOKENIZER_TRAIN_OPTIONS = ("steps", "batch_size", "lr")
+_DIFFUSION_ACTOR_OPTIONS = {"model": ("num_steps", "hidden", "depth", "beta_start", "beta_end", "clip_actions"),
+                            "train": ("steps", "lr", "batch_size", "weight_decay", "grad_clip")}
+
+
+def check_options(cfg: Any) -> None:
+    """The sections whose options are passed on by name, checked before anything runs: ``loss``
+    (:class:`~awp_rl.objectives.awp_loss.AWPLoss`), ``eval.adaol.hook`` (:class:`~awp_rl.collectors.adaol.AdaOLHook`,
+    its ``lora`` and ``buffer``), ``data.expert`` (the contact expert), ``tokenizer`` and ``tokenizer.train``,
+    ``model.horizons`` / ``model.sizes`` and ``baselines.diffusion_actor``. A misspelt option used to
+    surface where it was read — the AdaOL hook's after the whole training — or, in a section picked by
+    name, not at all.
+
+    >>> check_options({"eval": {"adaol": {"hook": {"lr": 1e-4, "updates_per_step": 2}}}})
+    Traceback (most recent call last):
+    ...
+    ValueError: eval.adaol.hook: unknown option(s) ['updates_per_step']; expected [...]
+    """
+    from awp_rl.collectors.adaol import AdaOLHook
+    from awp_rl.collectors.online import OnlineTransitionBuffer
+    from awp_rl.modules.lora import add_lora
+    from awp_rl.objectives.awp_loss import AWPLoss
+
+    cfg = as_config(cfg)
+    sections = [("loss", AWPLoss.__init__, ("self", "policy")),
+                ("eval.adaol.hook", AdaOLHook.__init__, ("self", "policy")),
+                ("eval.adaol.hook.lora", add_lora, ("policy",)),
+                ("eval.adaol.hook.buffer", OnlineTransitionBuffer.__init__, ("self",))]
+    if _task(cfg) == "contact":
+        from awp_rl.envs.contact_expert import ContactExpert
+
+        sections.append(("data.expert", ContactExpert.__init__, ("self",)))
+    for section, fn, skip in sections:
+        options = _plain(_get(cfg, section, None))
+        if options is not None:
+            _refuse_unknown_kwargs(section, options, fn, skip)
+    _tokenizer_kwargs(cfg)
+    _refuse_unknown_options("tokenizer.train", _plain(_get(cfg, "tokenizer.train", {})) or {}, _TOKENIZER_TRAIN_OPTIONS)
+    _horizons(cfg)
+    _size_overrides(cfg)
+    _refuse_unknown_options("baselines.diffusion_actor", _plain(_get(cfg, "baselines.diffusion_actor", {})) or {},
+                            ("enabled", *_DIFFUSION_ACTOR_OPTIONS["model"], *_DIFFUSION_ACTOR_OPTIONS["train"]))
+
+
 def _obs_history(cfg: DictConfig) -> int:
     """Steps of observation history the policy reads: ``T_c``, or ``force_history`` when longer."""
     h = _horizons(cfg)
@@ -474,13 +559,23 @@ def _horizons(cfg: DictConfig) -> Horizons:
     return dataclasses.replace(base, **over)
 
 
+def _size_overrides(cfg: DictConfig) -> dict[str, dict[str, Any]]:
+    """``model.sizes``: ``{stream: StreamConfig field overrides}``, unknown streams and fields refused."""
+    over = _plain(_get(cfg, "model.sizes", {})) or {}
+    unknown = set(over) - {"world_model", "action_expert", "force_predictor"}
+    if unknown:
+        raise ValueError(f"unknown model.sizes entries {sorted(unknown)}; expected world_model, action_expert, force_predictor")
+    known = {f.name for f in dataclasses.fields(StreamConfig)}
+    for name, fields in over.items():
+        bad = set(fields or {}) - known
+        if bad:
+            raise ValueError(f"unknown model.sizes.{name} fields {sorted(bad)}; expected a subset of {sorted(known)}")
+    return over
+
+
 def _stream(config: StreamConfig | None, overrides: Mapping | None, name: str) -> StreamConfig | None:
     if config is None or not overrides:
         return config
-    known = {f.name for f in dataclasses.fields(StreamConfig)}
-    unknown = set(overrides) - known
-    if unknown:
-        raise ValueError(f"unknown model.sizes.{name} fields {sorted(unknown)}; expected a subset of {sorted(known)}")
     return dataclasses.replace(config, **overrides)
 
 
@@ -509,10 +604,7 @@ def make_policy(cfg: Any, *, tokenizer=None, normalizers=None):
     name = str(_get(cfg, "model.preset", "tiny"))
     sizes = preset(name, latent_channels=tokenizer.latent_channels if tokenizer is not None else 16,
                    action_dim=dims["action_dim"], force_dim=dims["force_dim"] or 6, state_dim=dims["state_dim"])
-    over = _plain(_get(cfg, "model.sizes", {})) or {}
-    unknown = set(over) - {"world_model", "action_expert", "force_predictor"}
-    if unknown:
-        raise ValueError(f"unknown model.sizes entries {sorted(unknown)}; expected world_model, action_expert, force_predictor")
+    over = _size_overrides(cfg)
     wm_cfg = _stream(sizes.world_model, over.get("world_model"), "world_model")
     ae_cfg = _stream(sizes.action_expert, over.get("action_expert"), "action_expert")
     fp_cfg = _stream(sizes.force_predictor, over.get("force_predictor"), "force_predictor")
@@ -783,9 +875,8 @@ def make_diffusion_baseline(cfg: Any, storage, *, progress: bool = False):
     else:
         obs_keys = ("state",) if flag(cfg, "env.block_pose_in_state", False) else ("state", "block_pose")
     opts = _plain(_get(cfg, "baselines.diffusion_actor", {})) or {}
-    model_keys = ("num_steps", "hidden", "depth", "beta_start", "beta_end", "clip_actions")
-    train_keys = ("steps", "lr", "batch_size", "weight_decay", "grad_clip")
-    _refuse_unknown_options("baselines.diffusion_actor", opts, ("enabled", *model_keys, *train_keys))
+    model_keys = _DIFFUSION_ACTOR_OPTIONS["model"]
+    _refuse_unknown_options("baselines.diffusion_actor", opts, ("enabled", *model_keys, *_DIFFUSION_ACTOR_OPTIONS["train"]))
     kwargs = {k: opts[k] for k in model_keys if k in opts}
     torch.manual_seed(int(_get(cfg, "seed", 0)))
     baseline = _make(storage, history=h.history, horizon=h.horizon, obs_keys=obs_keys, **kwargs)
@@ -1000,6 +1091,7 @@ def run_recipe(cfg: Any) -> dict[str, Any]:
         check_resume(cfg, last)  # another dataset / seed, or past train.steps: refused, named
     make_domains(cfg)  # the evaluation's domains and seeds are refused now, not after the training
     eval_seeds(cfg)
+    check_options(cfg)  # so are the options of the sections passed on by name (the AdaOL hook's ...)
     progress = flag(cfg, "train.progress", True)
     timings: dict[str, float] = {}
 

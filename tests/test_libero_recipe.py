@@ -276,7 +276,7 @@ def test_results_are_named_after_the_run_and_captioned_with_the_libero_score(tmp
     base = [f"data.path={ds}", f"output_dir={tmp_path / 'out'}", f"results_dir={tmp_path / 'results'}",
             "eval.enabled=true", *TINY]
     recipe.main(_cfg(*base))
-    recipe.main(_cfg(*base, "+name=run2"))
+    recipe.main(_cfg(*base, "name=run2"))
     assert sorted(p.name for p in (tmp_path / "results").iterdir()) == ["results.json", "results.md",
                                                                          "run2.json", "run2.md"]
     for stem in ("results", "run2"):

@@ -16,11 +16,14 @@ os.environ.setdefault("MUJOCO_GL", "egl")  # before anything imports mujoco (tor
 import hydra  # noqa: E402
 from omegaconf import DictConfig  # noqa: E402
 
-from awp_rl.builders import run_recipe  # noqa: E402
+from awp_rl.builders import check_config, run_recipe  # noqa: E402
+
+CONFIG = os.path.join(os.path.dirname(os.path.abspath(__file__)), "config.yaml")
 
 
 @hydra.main(config_path=".", config_name="config", version_base="1.3")
 def main(cfg: DictConfig) -> dict:
+    check_config(cfg, CONFIG)  # a key config.yaml lacks (a misspelt preset field, a + override) is refused
     return run_recipe(cfg)
 
 

@@ -11,6 +11,7 @@
 #   python recipes/libero/main.py data.path=/data/libero_10_image                     # train + evaluate
 #   python recipes/libero/main.py data.path=/data/libero_10_image eval.enabled=false  # train only
 
+name: null                          # results file stem: <results_dir>/<name>.md|json (null: results)
 seed: 0
 output_dir: outputs/libero          # checkpoints, logs, the memory-mapped copy of the dataset
 results_dir: results/libero         # the results table (written by evaluation)

@@ -37,8 +37,8 @@ from torchrl.data import TensorStorage, Unbounded
 from torchrl.envs import CatFrames, Compose, ObservationTransform, RenameTransform, Transform, TransformedEnv
 from torchrl.envs import UnsqueezeTransform
 
-from awp_rl.builders import (flag, make_loss, make_normalizers, make_optimizer, make_sampler, make_scheduler,
-                             make_tokenizer, output_dir, refuse_past_steps)
+from awp_rl.builders import (check_config, flag, make_loss, make_normalizers, make_optimizer, make_sampler,
+                             make_scheduler, make_tokenizer, output_dir, refuse_past_steps)
 from awp_rl.training import LAST_CHECKPOINT, Trainer, fit_tokenizer, make_logger, truncate_csv_logs
 
 VIEWS = ("pixels", "pixels_wrist")
@@ -440,6 +440,7 @@ def _env_for_seed(cfg, task_id, text, seed):
 # ---------------------------------------------------------------------------------------------
 @hydra.main(version_base="1.3", config_path=".", config_name="config")
 def main(cfg: DictConfig) -> None:
+    check_config(cfg, Path(__file__).with_name("config.yaml"))  # a misspelt preset field or + override: refused
     try:
         check_requirements(cfg)  # fail before any time is spent
     except RequirementsError as err:
@@ -496,8 +497,8 @@ def main(cfg: DictConfig) -> None:
 
         rows = evaluate_libero(cfg, trainer.eval_policy, text)
         mean = sum(r.result.success_rate for r in rows) / len(rows)
-        # the caption's score is LIBERO's (not PushT's coverage); name=<run> (+name=... on the command
-        # line: config.yaml has none) keeps one run from overwriting another's results.md
+        # the caption's score is LIBERO's (not PushT's coverage); name=<run> keeps one run from
+        # overwriting another's results.md
         paths = write_results(rows, Path(cfg.results_dir), name=str(cfg.get("name", None) or "results"),
                               title=f"AWP on {cfg.env.suite}", score_text="the per-episode maximum reward",
                               meta={"mean_success": mean, "suite": str(cfg.env.suite),

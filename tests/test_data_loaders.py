@@ -4,6 +4,7 @@ from __future__ import annotations
 import importlib.util
 import io
 import json
+import re
 import sys
 import types
 from fractions import Fraction
@@ -436,3 +437,18 @@ def test_lerobot_malformed_data_errors_name_the_column_the_file_and_the_field(tm
                                       r"meta/episodes/\*\.parquet does not list \(it lists episodes 0, 1, 7\)")
     with pytest.raises(error, match=match):
         load_lerobot(root, progress=False)
+
+
+@pytest.mark.parametrize("rows, held", [([[1.0, 2.0, 3.0], [4.0], [5.0, 6.0]], "1 to 3 values"),
+                                        ([[1.0, 2.0, 3.0, 4.0], None], "4 value(s) each, and 1 null row(s)")])
+def test_lerobot_list_rows_of_unequal_length_are_refused_even_when_their_total_fits(rows, held):
+    """Three rows of 3, 1 and 2 values hold 6 = 3 x 2 values: the reshape to the declared [2] per row cut
+    row 0's third value into row 1 without a word (a null row, which flatten() drops, likewise)."""
+    from awp_rl.data.loaders import _column_tensor
+
+    column = pa.chunked_array([pa.array(rows, pa.list_(pa.float32()))])
+    with pytest.raises(ValueError, match=rf"column 'observation\.state' does not hold the shape .*\[2\] per row, "
+                                         rf"but its {len(rows)} row\(s\) hold {re.escape(held)}"):
+        _column_tensor(column, {"shape": [2]}, "observation.state")
+    even = pa.chunked_array([pa.array([[1.0, 2.0], [3.0, 4.0]], pa.list_(pa.float32()))])
+    assert _column_tensor(even, {"shape": [2]}, "observation.state").tolist() == [[1.0, 2.0], [3.0, 4.0]]

@@ -262,9 +262,17 @@ def _column_tensor(column, feature: dict | None, name: str = "?", source: str | 
     column = column.combine_chunks() if hasattr(column, "combine_chunks") else column
     n = len(column)
     if pa.types.is_list(column.type) or pa.types.is_fixed_size_list(column.type) or pa.types.is_large_list(column.type):
+        import pyarrow.compute as pc
+
         values = column.flatten().to_numpy(zero_copy_only=False)
         shape = tuple(feature["shape"]) if feature and "shape" in feature else (-1,)
+        sizes = pc.list_value_length(column)
+        # rows of unequal length (or null rows, which flatten() drops) can still add up to n x shape: the
+        # reshape would then cut values of one row into the next
+        uneven = sizes.null_count > 0 or (n > 0 and pc.min_max(sizes)["min"] != pc.min_max(sizes)["max"])
         try:
+            if uneven:
+                raise ValueError
             array = values.reshape(n, *shape)
         except ValueError:
             raise ValueError(f"{source + ': ' if source else ''}LeRobot column {name!r} does not hold the shape "
@@ -285,11 +293,13 @@ def _row_sizes(column) -> str:
     """How many values the rows of a list column hold, in words (``"2 values each"``, ``"1 to 3 values"``)."""
     import pyarrow.compute as pc
 
-    sizes = pc.list_value_length(column).drop_null().to_numpy(zero_copy_only=False)
+    lengths = pc.list_value_length(column)
+    nulls = f", and {lengths.null_count} null row(s)" if lengths.null_count else ""
+    sizes = lengths.drop_null().to_numpy(zero_copy_only=False)
     if len(sizes) == 0:
-        return "no values"
+        return "no values" + nulls
     lo, hi = int(np.min(sizes)), int(np.max(sizes))
-    return f"{lo} value(s) each" if lo == hi else f"{lo} to {hi} values"
+    return (f"{lo} value(s) each" if lo == hi else f"{lo} to {hi} values") + nulls
 
 
 def _positive_fps(info: dict):

@@ -5,6 +5,7 @@ whose ``domain`` changes the colours: a visual shift like PushT's, fast enough t
 model on in seconds. The chunk actor is also rolled out on PushT.
 """
 import copy
+import time
 import warnings
 
 import pytest
@@ -804,6 +805,29 @@ def test_background_observe_stores_the_batch_when_the_previous_work_failed():
         assert raised == 1 and steps == [8, 16, 24, 32, 40, 48], (background, steps)
         adapters.append([p.detach().clone() for p in lora_parameters(hook.policy)])
     assert all(torch.equal(a, b) for a, b in zip(*adapters))  # the same updates, the same adapters
+
+
+def test_background_close_stops_the_worker_when_its_last_work_failed():
+    """close() re-raised the worker's error before shutting the executor down: the thread stayed up
+    until a second close()."""
+    import threading
+
+    roll = _stream(seeds=(200,), steps=16)[0]
+    hook = _hook(_square_policy(), background=True)
+
+    def boom(window):
+        raise RuntimeError("boom")
+
+    hook._update = boom
+    hook.observe(roll[:8])  # its work starts in the worker and fails there
+    with pytest.raises(RuntimeError, match="boom"):
+        hook.close()
+    assert hook._executor is None
+    deadline = time.monotonic() + 10
+    while any(t.name.startswith("adaol") for t in threading.enumerate()) and time.monotonic() < deadline:
+        time.sleep(0.01)
+    assert not any(t.name.startswith("adaol") for t in threading.enumerate())
+    hook.close()  # nothing left to finish
 
 
 def test_background_refuses_active_dropout_in_train_mode():

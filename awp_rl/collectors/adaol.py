@@ -297,11 +297,14 @@ class AdaOLHook(TrainerHookBase):
             torch.clear_autocast_cache()
 
     def close(self) -> None:
-        """Finish the background work and stop the worker thread (a later :meth:`observe` starts a new one)."""
-        self.wait()
-        if self._executor is not None:
-            self._executor.shutdown(wait=True)
-            self._executor = None
+        """Finish the background work and stop the worker thread (a later :meth:`observe` starts a new one).
+        The worker stops even when its last work failed (the error is re-raised after)."""
+        try:
+            self.wait()
+        finally:
+            if self._executor is not None:
+                self._executor.shutdown(wait=True)
+                self._executor = None
 
     # -- data in ------------------------------------------------------------------------------
     def ingest(self, batch: TensorDictBase) -> TensorDictBase:

@@ -414,6 +414,20 @@ class TestWanVAETokenizer:
             ref = tok.vae.decode(z.permute(0, 2, 1, 3, 4) * std + mean).sample
             torch.testing.assert_close(out, ((ref + 1) / 2).clamp(0, 1).permute(0, 2, 1, 3, 4))
 
+    def test_latents_are_normalised_with_the_vae_configs_statistics(self):
+        """A VAE whose config holds other latents_mean / latents_std (a fine-tuned one) was normalised
+        with Wan2.1's constants all the same."""
+        torch.manual_seed(0)
+        mean, std = [0.5 * i for i in range(16)], [1.0 + 0.1 * i for i in range(16)]
+        tok = WanVAETokenizer(config={**TINY_VAE, "latents_mean": mean, "latents_std": std})
+        pixels = torch.randint(0, 256, (1, 5, 3, 16, 16), dtype=torch.uint8)
+        with torch.no_grad():
+            mu = tok.vae.encode(pixels.permute(0, 2, 1, 3, 4).float() / 127.5 - 1.0).latent_dist.mode()
+            want = (mu - torch.tensor(mean).view(1, 16, 1, 1, 1)) / torch.tensor(std).view(1, 16, 1, 1, 1)
+            torch.testing.assert_close(tok.encode(pixels), want.permute(0, 2, 1, 3, 4), rtol=1e-5, atol=1e-5)
+        with pytest.raises(ValueError, match="latents_mean holds 3 values, expected 16"):
+            WanVAETokenizer(config={**TINY_VAE, "latents_mean": [0.0, 0.0, 0.0]})
+
     def test_lengths_not_one_plus_4k(self):
         torch.manual_seed(0)
         vae = diffusers.AutoencoderKLWan(**TINY_VAE)

@@ -46,7 +46,8 @@ class WanVAETokenizer(Tokenizer):
     """Wan2.1 video VAE as an image-sequence tokenizer: ``encode`` pixels, ``decode`` latents.
 
     Pixels are ``[B, T, 3, H, W]``, either uint8 in 0..255 or floating point in [0, 1]; latents are
-    ``[B, T_lat, 16, H/8, W/8]`` normalised with the Wan2.1 statistics. ``encode`` uses the
+    ``[B, T_lat, 16, H/8, W/8]`` normalised with the VAE config's ``latents_mean`` / ``latents_std``
+    (diffusers' defaults: the Wan2.1 statistics). ``encode`` uses the
     posterior mean (deterministic, as Cosmos does). The VAE is frozen by default; gradients still
     flow through ``encode``/``decode`` to their inputs.
 
@@ -103,9 +104,11 @@ class WanVAETokenizer(Tokenizer):
         self.frozen = bool(freeze)
         if freeze:
             self.vae.eval().requires_grad_(False)
-        # [16] each; not persistent: they are constants of the format, not learned state.
-        self.register_buffer("latent_mean", torch.tensor(WAN21_LATENT_MEAN), persistent=False)
-        self.register_buffer("latent_std", torch.tensor(WAN21_LATENT_STD), persistent=False)
+        # [16] each, the VAE config's own (diffusers' latents_mean / latents_std: a fine-tuned VAE
+        # carries its statistics there) or Wan2.1's; not persistent: they travel with the config
+        mean, std = _latent_stats(vae)
+        self.register_buffer("latent_mean", mean, persistent=False)
+        self.register_buffer("latent_std", std, persistent=False)
 
     def train(self, mode: bool = True) -> "WanVAETokenizer":
         """A frozen VAE stays in eval mode whatever mode a parent module is put in."""
@@ -180,6 +183,22 @@ class WanVAETokenizer(Tokenizer):
 
     def _vae_dtype(self) -> torch.dtype:
         return next(self.vae.parameters()).dtype
+
+
+def _latent_stats(vae: nn.Module) -> tuple[torch.Tensor, torch.Tensor]:
+    """The per-channel latent statistics of ``vae``'s config, Wan2.1's where it has none."""
+    cfg = vae.config
+    out = []
+    for field, default in (("latents_mean", WAN21_LATENT_MEAN), ("latents_std", WAN21_LATENT_STD)):
+        value = getattr(cfg, field, None)
+        value = default if value is None else tuple(float(v) for v in value)
+        if len(value) != WanVAETokenizer.latent_channels:
+            raise ValueError(f"the VAE config's {field} holds {len(value)} values, expected "
+                             f"{WanVAETokenizer.latent_channels} (one per latent channel)")
+        if field == "latents_std" and min(value) <= 0:
+            raise ValueError(f"the VAE config's latents_std must be positive, got {list(value)}")
+        out.append(torch.tensor(value, dtype=torch.float32))
+    return out[0], out[1]
 
 
 def _check_vae(vae: nn.Module) -> None:

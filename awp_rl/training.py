@@ -37,7 +37,7 @@ from torch.optim.swa_utils import AveragedModel
 from tqdm.auto import tqdm
 
 from awp_rl._checks import refuse_other_state_layout
-from awp_rl.checkpoint import atomic_torch_save, load_checkpoint, read_checkpoint, save_checkpoint
+from awp_rl.checkpoint import atomic_torch_save, load_checkpoint, read_checkpoint, save_checkpoint, tree_crc32
 
 __all__ = ["DistInfo", "init_distributed", "Trainer", "TrainSummary", "ema_with_warmup", "train_tokenizer",
            "fit_tokenizer", "require_training_steps", "make_logger", "truncate_csv_logs", "LAST_CHECKPOINT"]
@@ -647,15 +647,26 @@ def fit_tokenizer(tokenizer, storage, path: str | os.PathLike, *, steps: int, re
     settings = _tokenizer_train_settings(kwargs)
     data = _frames_fingerprint(storage, settings["keys"])
     if resume and path.is_file():
-        saved = torch.load(path, map_location="cpu", weights_only=True)
+        try:
+            saved = torch.load(path, map_location="cpu", weights_only=True)
+        except Exception as exc:  # a damaged file (truncated by hand, bytes lost): retrained and replaced
+            warnings.warn(f"{path}: cannot read the saved tokenizer ({type(exc).__name__}); training it again",
+                          stacklevel=2)
+            saved = {}
+        if not isinstance(saved, dict):
+            saved = {}
         if (saved.get("config") == tokenizer.config() and saved.get("steps") == int(steps)
                 and saved.get("train") == settings and saved.get("data") == data):
-            tokenizer.load_state_dict(saved["state_dict"])
-            tokenizer.requires_grad_(False)
-            return tokenizer, {"trained": False, "loaded": True, "final_loss": saved.get("final_loss")}
+            if saved.get("crc32") == tree_crc32(saved.get("state_dict")):
+                tokenizer.load_state_dict(saved["state_dict"])
+                tokenizer.requires_grad_(False)
+                return tokenizer, {"trained": False, "loaded": True, "final_loss": saved.get("final_loss")}
+            warnings.warn(f"{path}: the saved tokenizer's weights fail their checksum (or predate it); "
+                          "training it again", stacklevel=2)
     losses = train_tokenizer(tokenizer, storage, steps=int(steps), **kwargs)
+    state = tokenizer.state_dict()
     atomic_torch_save({"config": tokenizer.config(), "steps": int(steps), "train": settings, "data": data,
-                       "state_dict": tokenizer.state_dict(), "final_loss": losses[-1]}, path)
+                       "state_dict": state, "crc32": tree_crc32(state), "final_loss": losses[-1]}, path)
     return tokenizer, {"trained": True, "loaded": False, "final_loss": losses[-1]}
 
 

@@ -304,3 +304,9 @@ def test_exact_mode_split_loss_counts_its_halves():
     assert all(losses[k].item() > 0 for k in LOSSES)
     with pytest.raises(ValueError, match="mode_split must be one of .* got 'half'"):
         _loss(policy, 0.5, mode_split="half")
+
+
+def test_an_empty_batch_is_refused_by_name():
+    """An empty batch crashed with a bare ZeroDivisionError (the fraction of mode-I samples)."""
+    with pytest.raises(ValueError, match=r"AWPLoss: the batch holds no samples \(batch_size \[0\]\)"):
+        _loss(_make_policy(randomise=False), 0.5)(_make_td()[:0])

@@ -181,6 +181,26 @@ class TestSaveLoadMerge:
         with pytest.raises(ValueError, match="not an awp_rl adapter file"):
             load_adapters(other, tmp_path / "b.pt")
 
+    def test_load_refuses_a_damaged_adapter_file(self, tmp_path):
+        """Bytes changed inside a saved tensor were loaded as other adapters without a word (the
+        checkpoint refuses the same damage by its checksum)."""
+        policy = _make_policy()
+        add_lora(policy, rank=4, layers=1)
+        _perturb_lora(policy)
+        path = save_adapters(policy, tmp_path / "a.pt")
+        payload = torch.load(path, weights_only=True)
+        first = next(iter(payload["adapters"].values()))
+        key = sorted(first)[0]
+        first[key] = first[key] + 1e-3  # the damage; the stored checksum is the original's
+        torch.save(payload, path)
+        fresh = _make_policy()
+        with pytest.raises(ValueError, match="checksum mismatch"):
+            load_adapters(fresh, path)
+        assert not has_lora(fresh)  # left as it was
+        del payload["crc32"]  # a file saved before the checksum still loads
+        torch.save(payload, path)
+        load_adapters(_make_policy(), path)
+
     def test_state_dict_round_trip(self):
         policy = _make_policy()
         add_lora(policy, rank=4, layers=1)

@@ -305,6 +305,32 @@ def test_tokenizer_training_lowers_reconstruction_and_is_cached(tmp_path):
     assert info["loaded"] and torch.equal(tok3.encoder[0][0].weight, tok2.encoder[0][0].weight)
 
 
+def test_fit_tokenizer_retrains_a_damaged_saved_tokenizer(tmp_path):
+    """A saved tokenizer whose weights had changed on disk (or a truncated file) was reused — or
+    crashed torch.load — instead of being trained again."""
+    n = 16
+    pixels = torch.randint(0, 255, (n, 3, 16, 16), dtype=torch.uint8, generator=torch.Generator().manual_seed(0))
+    storage = TensorStorage(TensorDict({"pixels": pixels, "episode": torch.zeros(n, dtype=torch.long)}, [n]))
+    def tok():
+        torch.manual_seed(0)  # the same initial weights each time
+        return ConvAutoencoderTokenizer(latent_channels=4, downsample=4, base_channels=8)
+
+    path = tmp_path / "tok.pt"
+    trained, info = fit_tokenizer(tok(), storage, path, steps=2, batch_size=4, progress=False)
+    assert info["trained"]
+    saved = torch.load(path, weights_only=True)
+    key = sorted(saved["state_dict"])[0]
+    saved["state_dict"][key] = saved["state_dict"][key] + 1.0
+    torch.save(saved, path)
+    with pytest.warns(UserWarning, match="fail their checksum"):
+        again, info = fit_tokenizer(tok(), storage, path, steps=2, batch_size=4, progress=False)
+    assert info["trained"] and torch.equal(again.state_dict()[key], trained.state_dict()[key])
+    assert fit_tokenizer(tok(), storage, path, steps=2, batch_size=4, progress=False)[1]["loaded"]  # replaced
+    path.write_bytes(path.read_bytes()[:100])  # truncated
+    with pytest.warns(UserWarning, match="cannot read the saved tokenizer"):
+        assert fit_tokenizer(tok(), storage, path, steps=2, batch_size=4, progress=False)[1]["trained"]
+
+
 # ------------------------------------------------------------------------- review fixes (train)
 def test_make_trainer_null_disables_ema_and_clipping(tmp_path):
     """``train.ema_decay: null`` / ``train.grad_clip: null`` disable the EMA / clipping (as the Trainer

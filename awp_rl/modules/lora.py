@@ -310,10 +310,11 @@ def load_lora_state_dict(policy: nn.Module, state: dict[str, dict[str, torch.Ten
 
 def save_adapters(policy: nn.Module, path: str | os.PathLike) -> Path:
     """Save the adapters alone (spec + peft state dicts), atomically; loadable with ``weights_only=True``."""
-    from awp_rl.checkpoint import atomic_torch_save
+    from awp_rl.checkpoint import atomic_torch_save, tree_crc32
 
     payload = {"format": FORMAT, "version": VERSION, "spec": lora_spec(policy).public(),
                "adapters": lora_state_dict(policy)}
+    payload["crc32"] = tree_crc32([payload["spec"], payload["adapters"]])  # load_adapters refuses a damaged file
     return atomic_torch_save(payload, path)
 
 
@@ -331,6 +332,11 @@ def load_adapters(policy: nn.Module, path: str | os.PathLike) -> list[str]:
     saved = payload.get("spec")
     if not isinstance(saved, dict) or "adapters" not in payload:
         raise ValueError(f"{path}: adapter file without a spec or adapters")
+    if "crc32" in payload:  # files saved before the checksum have none
+        from awp_rl.checkpoint import tree_crc32
+
+        if tree_crc32([saved, payload["adapters"]]) != payload["crc32"]:
+            raise ValueError(f"{path}: adapter file checksum mismatch (the file is damaged)")
     added = not has_lora(policy)
     if added:  # a fixed seed: the loaded weights overwrite the init, which must not draw the global RNG
         add_lora(policy, rank=saved["rank"], layers=saved["layers"], targets=tuple(saved["targets"]),

@@ -216,6 +216,8 @@ class AWPLoss(LossModule):
         policy = self.policy
         p = policy.prepare(tensordict, future=self.p_action < 1, action=policy.has("action"), keys=self._policy_keys())
         b = p.batch
+        if b == 0:  # a mean over no samples (the policy acts on empty batches; training on one is a bug upstream)
+            raise ValueError(f"AWPLoss: the batch holds no samples (batch_size {list(tensordict.batch_size)})")
         device = p.action.device if p.action is not None else (p.latents.device if p.latents is not None else p.force.device)
         mode_act = self.sample_modes(b).to(device)
         zero = torch.zeros((), device=device)

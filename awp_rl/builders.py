@@ -1081,7 +1081,7 @@ def run_recipe(cfg: Any) -> dict[str, Any]:
 
     cfg = as_config(cfg)
     t_start = time.perf_counter()
-    info = init_distributed(device=_get(cfg, "device", "cpu"))
+    info = init_distributed(device=_get(cfg, "device", "cpu"), timeout_s=_get(cfg, "dist_timeout_s", None))
     if _get(cfg, "num_threads", None):
         torch.set_num_threads(int(cfg.num_threads))
     output_dir(cfg)
@@ -1131,6 +1131,13 @@ def run_recipe(cfg: Any) -> dict[str, Any]:
     elif info.is_main:
         print(f"[train] the checkpoint is at step {summary.steps}, already train.steps={trainer.steps}: "
               "nothing to train, evaluating", flush=True)
+    if info.world_size > 1:
+        # the other ranks are done: they leave now rather than wait in a barrier while rank 0
+        # evaluates (an evaluation of more than the group's timeout — 30 min on gloo — killed the job)
+        dist.barrier()
+        dist.destroy_process_group()
+        if not info.is_main:
+            return {}
 
     result: dict[str, Any] = {}
     if info.is_main:
@@ -1165,7 +1172,4 @@ def run_recipe(cfg: Any) -> dict[str, Any]:
         print(f"\n{results_table(rows, sem=True)}\n", flush=True)
         print(f"[done] {timings['total_s'] / 60:.1f} min; table: {paths['md']}", flush=True)
         result = {"rows": [r.to_dict() for r in rows], "timings_s": timings}
-    if info.world_size > 1:
-        dist.barrier()
-        dist.destroy_process_group()
     return result

@@ -60,17 +60,26 @@ class DistInfo:
         return self.rank == 0
 
 
-def init_distributed(backend: str | None = None, device: str | None = None) -> DistInfo:
-    """Join the process group that ``torchrun`` describes in the environment (``WORLD_SIZE`` > 1).
+def init_distributed(backend: str | None = None, device: str | None = None,
+                     timeout_s: float | None = None) -> DistInfo:
+    """Join the process group that ``torchrun`` describes in the environment (``WORLD_SIZE`` > 1),
+    or describe the one the caller already initialised (``torch.multiprocessing.spawn`` +
+    ``init_process_group(rank=..., world_size=...)``, no ``WORLD_SIZE`` needed).
 
     Without torchrun (or with one process) nothing is initialised. The backend defaults to
     ``nccl`` when CUDA is available and ``gloo`` otherwise; each process takes the GPU of its
     ``LOCAL_RANK`` (also for ``device="cuda"`` without an index; an explicit ``cuda:<i>`` is kept).
+    ``timeout_s``: how long a collective (a barrier) waits for the other ranks (torch's default:
+    30 min for gloo, 10 for nccl) — the recipes' other ranks wait there while rank 0 collects the
+    demonstrations or trains the tokenizer.
 
     >>> init_distributed().world_size  # a plain python process
     1
     """
-    world = int(os.environ.get("WORLD_SIZE", "1"))
+    if dist.is_available() and dist.is_initialized():
+        world = dist.get_world_size()
+    else:
+        world = int(os.environ.get("WORLD_SIZE", "1"))
     local_rank = int(os.environ.get("LOCAL_RANK", "0"))
     use_cuda = torch.cuda.is_available() and device != "cpu"
     dev = torch.device(device) if device not in (None, "auto") else (
@@ -82,7 +91,10 @@ def init_distributed(backend: str | None = None, device: str | None = None) -> D
     if not dist.is_initialized():
         if dev.type == "cuda":
             torch.cuda.set_device(dev)
-        dist.init_process_group(backend or ("nccl" if dev.type == "cuda" else "gloo"))
+        import datetime
+
+        kwargs = {} if timeout_s is None else {"timeout": datetime.timedelta(seconds=float(timeout_s))}
+        dist.init_process_group(backend or ("nccl" if dev.type == "cuda" else "gloo"), **kwargs)
     return DistInfo(dist.get_rank(), dist.get_world_size(), local_rank, dev)
 
 

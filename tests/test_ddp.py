@@ -216,6 +216,87 @@ def test_a_non_finite_loss_on_one_rank_stops_every_rank(tmp_path):
         assert step == "2" and "on this rank or another" in message
 
 
+def _recipe_worker(out: Path) -> None:
+    """recipes/pusht/main.py (smoke) under torchrun, recording whether rank 0 evaluates inside the
+    process group (the other ranks then wait in a barrier, bounded by the group's timeout)."""
+    import runpy
+
+    import torch.distributed as dist
+
+    from awp_rl import builders as B
+
+    run_evaluation = B.run_evaluation
+
+    def recording(*args, **kwargs):
+        (out / "eval_in_group").write_text(str(dist.is_initialized()))
+        return run_evaluation(*args, **kwargs)
+
+    B.run_evaluation = recording
+    root = Path(__file__).parents[1]
+    sys.argv = [str(root / "recipes/pusht/main.py"), "preset=smoke", f"output_dir={out / 'out'}",
+                f"results_dir={out / 'results'}", "baselines.diffusion_actor.enabled=false", "dist_timeout_s=600"]
+    runpy.run_path(sys.argv[0], run_name="__main__")
+    (out / f"returned{os.environ['RANK']}").write_text("")
+
+
+def _spawned(rank: int, init_file: str, out: str) -> None:
+    import torch.distributed as dist
+
+    from awp_rl.training import init_distributed
+
+    dist.init_process_group("gloo", init_method=f"file://{init_file}", rank=rank, world_size=2)
+    info = init_distributed()
+    Path(out, f"spawned{rank}").write_text(f"{info.rank} {info.world_size} {info.is_main}")
+    dist.destroy_process_group()
+
+
+def _spawn_worker(out: Path) -> None:
+    import torch.multiprocessing as mp
+
+    for name in ("WORLD_SIZE", "RANK", "LOCAL_RANK"):
+        os.environ.pop(name, None)
+    mp.spawn(_spawned, args=(str(out / "init"), str(out)), nprocs=2)
+
+
+def test_the_other_ranks_leave_before_rank_0_evaluates(tmp_path):
+    """Rank 0 evaluated inside the process group while the other ranks waited in a barrier for it: an
+    evaluation longer than the group's timeout (30 min on gloo; the small preset's takes ~60) killed
+    the job. Now every rank leaves the group after training; rank 0 evaluates outside it."""
+    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(Path(__file__).parents[1]))
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node=2", "--master_port=0",
+           "--rdzv_backend=c10d", "--rdzv_endpoint=localhost:0", __file__, str(tmp_path), "recipe"]
+    proc = subprocess.run(cmd, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=240)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    assert (tmp_path / "eval_in_group").read_text() == "False"
+    assert (tmp_path / "returned0").exists() and (tmp_path / "returned1").exists()
+    assert (tmp_path / "results" / "smoke.json").is_file()
+
+
+def test_init_distributed_reads_a_group_the_caller_initialised(tmp_path):
+    """A group initialised by the caller (torch.multiprocessing.spawn, no WORLD_SIZE in the environment)
+    was described as rank 0 of 1 in every process: each trained alone and wrote the checkpoint."""
+    env = dict(os.environ, OMP_NUM_THREADS="1", PYTHONPATH=str(Path(__file__).parents[1]))
+    proc = subprocess.run([sys.executable, __file__, str(tmp_path), "spawn"], env=env, capture_output=True,
+                          text=True, timeout=240)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    assert [(tmp_path / f"spawned{r}").read_text() for r in (0, 1)] == ["0 2 True", "1 2 False"]
+
+
+def test_init_distributed_passes_the_timeout(monkeypatch):
+    import datetime
+
+    import awp_rl.training as T
+
+    seen = {}
+    monkeypatch.setenv("WORLD_SIZE", "2")
+    monkeypatch.setattr(T.dist, "is_initialized", lambda: bool(seen))
+    monkeypatch.setattr(T.dist, "init_process_group", lambda backend, **kw: seen.update(backend=backend, **kw))
+    monkeypatch.setattr(T.dist, "get_rank", lambda: 0)
+    monkeypatch.setattr(T.dist, "get_world_size", lambda: 2)
+    T.init_distributed(device="cpu", timeout_s=90)
+    assert seen == {"backend": "gloo", "timeout": datetime.timedelta(seconds=90)}
+
+
 if __name__ == "__main__":
-    workers = {"draws": _draws_worker, "nan": _nan_worker}
+    workers = {"draws": _draws_worker, "nan": _nan_worker, "recipe": _recipe_worker, "spawn": _spawn_worker}
     workers.get(sys.argv[2] if len(sys.argv) > 2 else "", _worker)(Path(sys.argv[1]))

@@ -12,6 +12,7 @@ results_dir: results/contact
 resume: false              # true: continue <output_dir>/checkpoints/last.pt (same data and seed); false: a fresh run deletes it and the CSV logs first
 num_threads: 1
 device: cpu
+dist_timeout_s: 14400      # torchrun: how long the other ranks wait while rank 0 collects the demos or trains the tokenizer
 
 env:
   name: contact

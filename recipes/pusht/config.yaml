@@ -12,6 +12,7 @@ results_dir: results/pusht
 resume: false              # true: continue <output_dir>/checkpoints/last.pt (same data and seed); false: a fresh run deletes it and the CSV logs first
 num_threads: 1             # torch intra-op threads (tiny models on a shared 2-core machine: 1 is fastest)
 device: cpu                # cpu | cuda | auto
+dist_timeout_s: 14400      # torchrun: how long the other ranks wait while rank 0 collects the demos or trains the tokenizer
 
 env:
   name: pusht

@@ -21,3 +21,24 @@ def refuse_other_state_layout(saved_optimizer: dict, settings: list[dict], where
         if "amsgrad" in mine and bool(group.get("amsgrad", False)) != bool(mine["amsgrad"]):
             raise ValueError(f"{where}: param group {i} was saved with amsgrad={group.get('amsgrad')!r}, this optimiser "
                              f"has amsgrad={mine['amsgrad']!r} (another state layout); use the saved setting")
+
+
+def cpu_has_fast_bf16() -> bool:
+    """Whether this CPU computes bf16 matmuls natively (oneDNN's AVX512-BF16 / AMX kernels). Without them
+    (e.g. AVX2-only hosts) torch emulates bf16 and a matmul is ~90x slower than fp32, not faster."""
+    import torch
+
+    try:
+        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    except (AttributeError, RuntimeError):  # a build without oneDNN
+        return False
+
+
+def warn_slow_bf16(where: str) -> None:
+    """A warning when ``where`` asks for bf16 on a CPU without native bf16 matmuls."""
+    if not cpu_has_fast_bf16():
+        import warnings
+
+        warnings.warn(f"{where}: this CPU has no native bf16 matmul (no AVX512-BF16 / AMX; torch reports "
+                      f"{__import__('torch').backends.cpu.get_cpu_capability()}): bf16 is emulated here and ~90x slower "
+                      "than fp32, not faster; use fp32", stacklevel=3)

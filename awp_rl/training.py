@@ -234,6 +234,10 @@ class Trainer:
         self.progress = progress
         # without dist_info: the policy's device (bf16 autocast follows it; a CUDA policy is not a CPU run)
         self.dist = dist_info or DistInfo(device=next((p.device for p in policy.parameters()), torch.device("cpu")))
+        if self.bf16 and self.dist.device.type == "cpu":
+            from awp_rl._checks import warn_slow_bf16
+
+            warn_slow_bf16("Trainer(bf16=True) (train.bf16)")
         self.checkpoint_extra = dict(checkpoint_extra or {})
         self.step = 0
         self._step_lr = float("nan")

@@ -832,3 +832,25 @@ def test_a_multiplicative_lr_resumes_as_saved(tmp_path):
     trainer(3).train()
     resumed = trainer(6)
     assert resumed.resume() and resumed.optimizer.param_groups[0]["lr"] == pytest.approx(1e-3 * 0.5 ** 3)
+
+
+@pytest.mark.parametrize("fast", [True, False])
+def test_bf16_on_a_cpu_without_native_bf16_warns(monkeypatch, fast):
+    """On AVX2-only hosts bf16 matmuls are emulated (~90x slower than fp32): train.bf16=true and the
+    bf16 inference copy slowed runs down silently there."""
+    import warnings
+
+    import awp_rl._checks as C
+
+    monkeypatch.setattr(C, "cpu_has_fast_bf16", lambda: fast)
+    cfg = _cfg(**{"train.steps": 1, "train.bf16": True, "train.progress": "false"})
+    storage = _storage()
+    policy = B.make_policy(cfg, normalizers=B.make_normalizers(cfg, storage))
+    with warnings.catch_warnings(record=True) as seen:
+        warnings.simplefilter("always")
+        B.make_trainer(cfg, policy, storage)
+        policy.for_inference(compile=False)
+    slow = [w for w in seen if "no native bf16 matmul" in str(w.message)]
+    assert len(slow) == (0 if fast else 2), [str(w.message) for w in seen]
+    if not fast:
+        assert "train.bf16" in str(slow[0].message) and "for_inference" in str(slow[1].message)

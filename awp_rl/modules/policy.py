@@ -622,6 +622,10 @@ class AdaWorldPolicy(TensorDictModuleBase):
                 raise ValueError(f"for_inference: dtype must be torch.bfloat16 or torch.float16 (autocast's reduced "
                                  f"precisions) or None / torch.float32, got {dtype}; for a float64 policy use "
                                  "policy.double()")
+            if dtype == torch.bfloat16 and all(p.device.type == "cpu" for p in self.parameters()):
+                from awp_rl._checks import warn_slow_bf16
+
+                warn_slow_bf16("for_inference(dtype=torch.bfloat16)")
             for name, child in fast.named_children():
                 if name not in ("tokenizer", "normalizers"):
                     child.to(dtype)

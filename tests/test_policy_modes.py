@@ -482,3 +482,27 @@ def test_decoded_imagination_of_a_nested_view_lands_under_its_nested_key():
     out = policy.imagine(td, num_steps=1, decode=True, generator=torch.Generator().manual_seed(0))
     assert imagined_key(("obs", "pixels")) == ("next", "obs", "pixels_imagined")
     assert out["next", "obs", "pixels_imagined"].shape[:2] == (2, policy.horizons.future_frames)
+
+
+@pytest.mark.filterwarnings("ignore:`torch.jit.script_method` is deprecated:DeprecationWarning")  # Inductor freezing
+def test_for_inference_without_compile_is_eager_and_fp32_means_fp32():
+    """for_inference(compile=False) of a compiled policy (or of an earlier copy) kept the source's
+    compiled blocks and its weight guard; dtype=None / float32 kept a float64 or bf16 source's dtype."""
+    from awp_rl.modules.fusion import run_blocks
+
+    policy = AdaWorldPolicy.from_preset("tiny", tokenizer=PixelPatchTokenizer(8))
+    policy.compile_blocks().compile_sampling()  # nothing compiles until it acts
+    fast = policy.for_inference(compile=False)
+    assert fast._full_blocks is run_blocks and fast._known_blocks is run_blocks and fast._step_blocks is run_blocks
+    guarded = policy.for_inference(dtype=None)  # compiled, guarded (nothing compiles until it acts)
+    again = guarded.for_inference(compile=False)
+    assert again._frozen_versions is None and again._full_blocks is run_blocks
+    with torch.no_grad():
+        next(again.parameters()).add_(1.0)  # its own weights may change: no guard
+    again._check_frozen()
+    for source in (policy.double(), AdaWorldPolicy.from_preset("tiny", tokenizer=PixelPatchTokenizer(8)).to(torch.bfloat16),
+                   policy.float().for_inference(torch.float16, compile=False)):
+        for dtype in (None, torch.float32):
+            copy_ = source.for_inference(dtype, compile=False)
+            streams = [p.dtype for n, p in copy_.named_parameters() if not n.startswith(("tokenizer", "normalizers"))]
+            assert set(streams) == {torch.float32} and copy_._autocast_dtype is None, (source, dtype, set(streams))

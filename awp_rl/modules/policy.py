@@ -617,7 +617,15 @@ class AdaWorldPolicy(TensorDictModuleBase):
         import copy
 
         fast = copy.deepcopy(self).eval().requires_grad_(False)
-        if dtype is not None and dtype != torch.float32:
+        # the copy starts eager and unguarded whatever this policy is (compiled blocks, an earlier copy)
+        fast.compile_sampling(False).compile_blocks(False)
+        fast._frozen_versions = None
+        fast._autocast_dtype = None
+        if dtype is None or dtype == torch.float32:
+            for name, child in fast.named_children():  # "keeps fp32 weights": also from a float64 / bf16 source
+                if name not in ("tokenizer", "normalizers"):
+                    child.float()
+        else:
             if dtype not in (torch.bfloat16, torch.float16):
                 raise ValueError(f"for_inference: dtype must be torch.bfloat16 or torch.float16 (autocast's reduced "
                                  f"precisions) or None / torch.float32, got {dtype}; for a float64 policy use "

@@ -5,14 +5,18 @@ episode (``episodes/ep_000007``, moved into place by a rename once fully written
 ``request.json`` (what is being collected). An interrupted run keeps the finished episodes; the
 episode that was cut off is redone from its seed. When every episode is there they are
 concatenated into ``<path>`` (see :mod:`awp_rl.data.storage`) in one atomic move, so an existing
-dataset at ``<path>`` stays intact until the new one is complete.
+dataset at ``<path>`` stays intact until the new one is complete. ``<path>.lock`` claims the path for
+one collecting process. A ``<path>`` that is a symbolic link is collected through: ``.partial``,
+``.lock`` and the dataset sit beside the link's target.
 """
 from __future__ import annotations
 
 import inspect
 import json
 import os
+import re
 import shutil
+import tempfile
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
 
@@ -23,7 +27,13 @@ from torchrl.data import TensorStorage
 from torchrl.envs import EnvBase
 from tqdm.auto import tqdm
 
+from awp_rl._io import _alive, atomic_write, sweep_temporaries
 from awp_rl.data.storage import read_metadata, read_steps, write_steps
+
+try:
+    import fcntl
+except ImportError:  # not POSIX (Windows): the lock falls back to a pid file, see _lock
+    fcntl = None
 
 __all__ = ["DatasetRequestError", "collect_demonstrations", "load_demonstrations"]
 
@@ -144,12 +154,24 @@ def collect_demonstrations(
                                       "reuse it; pass overwrite=True to collect it again, or resume=True to return it")
             raise DatasetRequestError(path, _differences(there, request))
 
-    lock = _lock(path)  # two collections into one path would overwrite each other's episodes
+    # a symlinked path: the lock and the partial folder go beside the real dataset (one lock, whichever
+    # link a collection goes through), and the dataset is written through the link
+    real = Path(os.path.realpath(path))
+    lock = _lock(real)  # two collections into one path would overwrite each other's episodes
     try:
-        return _collect(path, env_factory, expert_fn, n_episodes, seeds, request, progress, resume, env_kwargs,
+        return _collect(real, env_factory, expert_fn, n_episodes, seeds, request, progress, resume, env_kwargs,
                         max_steps)
     finally:
-        lock.unlink(missing_ok=True)
+        lock.release()
+
+
+def _read_request(file: Path) -> Any:
+    """The request stored in ``file``; ``None`` when there is none, or it does not read back (cut off
+    by an older version that wrote it in place, damaged): that partial folder is then not resumed."""
+    try:
+        return json.loads(file.read_text())
+    except (OSError, ValueError):  # missing, unreadable, not UTF-8 (UnicodeDecodeError), not JSON
+        return None
 
 
 def _collect(path: Path, env_factory, expert_fn, n_episodes, seeds, request, progress, resume, env_kwargs,
@@ -157,11 +179,12 @@ def _collect(path: Path, env_factory, expert_fn, n_episodes, seeds, request, pro
     partial = path.with_name(f"{path.name}.partial")
     episodes_dir = partial / _EPISODES
     if partial.exists():
-        old = json.loads((partial / _REQUEST).read_text()) if (partial / _REQUEST).is_file() else None
-        if not resume or old != request:
+        if not resume or _read_request(partial / _REQUEST) != request:
             shutil.rmtree(partial)
     episodes_dir.mkdir(parents=True, exist_ok=True)
-    (partial / _REQUEST).write_text(json.dumps(request))
+    # atomic: an interruption leaves the previous request.json or none, never a cut-off one
+    text = json.dumps(request).encode("utf-8")
+    atomic_write(partial / _REQUEST, lambda f: f.write(text))
     for leftover in episodes_dir.glob("*.writing"):  # the episode cut off last time
         shutil.rmtree(leftover)
 
@@ -208,38 +231,136 @@ def load_demonstrations(path: str | os.PathLike, in_memory: bool = False) -> Ten
     return read_steps(path, in_memory=in_memory)
 
 
-def _lock(path: Path) -> Path:
-    """Claim ``path`` for this process (``<path>.lock`` holds its pid); refuse while another live
-    process collects into it; a lock left by a dead process is taken over."""
+class _Lock:
+    """A claim on a dataset path (:func:`_lock`); ``release()`` gives it up and removes the lock file."""
+
+    def __init__(self, file: Path, fd: int | None = None):
+        self.file, self._fd = file, fd
+
+    def release(self) -> None:
+        if self._fd is None:  # the pid-file fallback: remove the lock if it still is ours
+            if _read_pid(self.file) == os.getpid():
+                self.file.unlink(missing_ok=True)
+            return
+        try:
+            # unlinked while still locked: a process that opened this file meanwhile finds, once it gets
+            # the lock, that the path no longer names it, and starts over on a fresh one
+            if _same_file(self.file, self._fd):
+                self.file.unlink(missing_ok=True)
+        finally:
+            os.close(self._fd)  # releases the flock
+            self._fd = None
+
+
+def _busy(path: Path, lock: Path, pid: int | None) -> RuntimeError:
+    who = f"process {pid}" if pid else "another process"
+    return RuntimeError(f"{path} is being collected by {who} (lock {lock}); wait for it or collect into another path")
+
+
+_FLOCKED = "flock"  # after the pid in a lock file claimed by flock
+
+
+def _read_lock(file: Path) -> tuple[int | None, bool]:
+    """The pid a lock file names (``None`` if none) and whether it was claimed by ``flock``."""
+    try:
+        words = file.read_text().split()
+        pid = int(words[0]) if words else 0
+    except (OSError, ValueError):
+        return None, False
+    return (pid if pid > 0 else None), words[1:2] == [_FLOCKED]
+
+
+def _read_pid(file: Path) -> int | None:
+    return _read_lock(file)[0]
+
+
+def _same_file(file: Path, fd: int) -> bool:
+    """Whether ``file`` (still) names the open file ``fd``."""
+    try:
+        a, b = os.stat(file), os.fstat(fd)
+    except OSError:
+        return False
+    return (a.st_dev, a.st_ino) == (b.st_dev, b.st_ino)
+
+
+def _lock(path: Path) -> _Lock:
+    """Claim ``path`` for this process; refuse while another live process collects into it.
+
+    ``<path>.lock`` holds the collector's pid (for the message). Where ``fcntl`` exists the claim
+    is an exclusive ``flock`` on that file, held for the whole collection: the kernel releases it
+    when the process ends, however it ends, so a lock left by a dead process is simply taken over,
+    and two starters can never both hold it. A lock file that names a live process other than this
+    one and was not written by a flock holder (a collector of an older awp_rl, which claimed by pid
+    only) is respected too. Elsewhere the pid file is the lock (see :func:`_lock_by_pid`).
+    """
     lock = path.with_name(f"{path.name}.lock")
     lock.parent.mkdir(parents=True, exist_ok=True)
-    for _ in range(2):
+    if fcntl is None:
+        return _lock_by_pid(path, lock)
+    for _ in range(100):  # a retry only when the file was removed or replaced while being locked
+        fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o666)
         try:
-            fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
-        except FileExistsError:
             try:
-                pid = int(lock.read_text() or 0)
-            except (OSError, ValueError):
-                pid = 0
-            if pid and pid != os.getpid() and _alive(pid):
-                raise RuntimeError(f"{path} is being collected by process {pid} (lock {lock}); "
-                                   "wait for it or collect into another path") from None
-            lock.unlink(missing_ok=True)  # stale: its process is gone
-            continue
-        with os.fdopen(fd, "w") as f:
-            f.write(str(os.getpid()))
-        return lock
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except (BlockingIOError, PermissionError):  # EWOULDBLOCK (or EACCES): held by a live process
+                raise _busy(path, lock, _read_pid(lock)) from None
+            if not _same_file(lock, fd):  # its holder released (removed) it between our open and flock
+                os.close(fd)
+                continue
+            # a lock left by a flock holder is stale now (the kernel released it): taken over, even if
+            # its pid was given to another process since
+            pid, flocked = _read_lock(lock)
+            if not flocked and pid and pid != os.getpid() and _alive(pid):  # a pid-only claim of an older awp_rl
+                raise _busy(path, lock, pid)
+            os.ftruncate(fd, 0)
+            os.write(fd, f"{os.getpid()} {_FLOCKED}\n".encode())
+            return _Lock(lock, fd)
+        except BaseException:
+            try:
+                os.close(fd)
+            except OSError:  # closed above before a retry
+                pass
+            raise
     raise RuntimeError(f"could not claim {lock}")
 
 
-def _alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
+def _lock_by_pid(path: Path, lock: Path) -> _Lock:
+    """The claim without ``fcntl``: ``lock`` is created already holding this process's pid (written to
+    a temporary file, then hard-linked into place, which fails if the lock exists), so a lock is never
+    seen empty. A lock whose process is gone is moved aside to a name of this process, checked again
+    there (another starter may have replaced it meanwhile) and removed; then the claim is retried."""
+    me = os.getpid()
+    # the temporaries of starters that were killed
+    sweep_temporaries(lock.parent, re.escape(f".{lock.name}.") + r"(?P<pid>\d+)\.(?:[^.]+\.tmp|stale)")
+    for _ in range(100):
+        fd, tmp = tempfile.mkstemp(prefix=f".{lock.name}.{me}.", suffix=".tmp", dir=lock.parent)
+        try:
+            with os.fdopen(fd, "w") as f:
+                f.write(str(me))
+            os.link(tmp, lock)
+            return _Lock(lock)
+        except FileExistsError:
+            pass
+        finally:
+            os.unlink(tmp)
+        pid = _read_pid(lock)
+        if pid and pid != me and _alive(pid):
+            raise _busy(path, lock, pid)
+        aside = lock.with_name(f".{lock.name}.{me}.stale")
+        try:
+            os.replace(lock, aside)
+        except FileNotFoundError:  # another starter moved it first
+            continue
+        pid = _read_pid(aside)
+        if pid and pid != me and _alive(pid):  # a fresh lock of a live starter that replaced the stale one
+            try:
+                os.link(aside, lock)  # put it back
+            except FileExistsError:
+                pass
+            os.unlink(aside)
+            raise _busy(path, lock, pid)
+        os.unlink(aside)
+    raise RuntimeError(f"could not claim {lock}")
 
 
 def _episode_name(i: int) -> str:

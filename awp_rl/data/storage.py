@@ -11,13 +11,17 @@ the trainers see one layout::
 
 Steps of one episode are contiguous and ordered; ``episode`` (int64, scalar per step) holds the
 trajectory id, observation keys follow TorchRL's ``("next", key)`` convention and pixels are
-uint8 ``[3, H, W]`` (``docs/data_contract.md``). Writes go to ``<path>.tmp-<pid>`` and are moved
-into place with one ``os.replace``, so a reader never sees a half-written dataset.
+uint8 ``[3, H, W]`` (``docs/data_contract.md``). Writes go to ``<path>.tmp-<pid>-<host>`` and are
+moved into place with one ``os.replace``, so a reader never sees a half-written dataset; the
+temporaries left by a writer that was killed are removed by the next write of the same path. A
+``<path>`` that is a symbolic link is written through (the link stays, its target gets the data).
+Readers refuse a ``meta.json`` of another ``format`` or of a ``version`` they do not read.
 """
 from __future__ import annotations
 
 import json
 import os
+import re
 import shutil
 from pathlib import Path
 from typing import Any, Mapping
@@ -26,8 +30,11 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import TensorStorage
 
+from awp_rl._io import claimed, owner, sweep_temporaries
+
 FORMAT = "awp_rl.steps"
-VERSION = 1
+VERSION = 1  # the layout version write_steps writes
+READ_VERSIONS = (1,)  # the layout versions read_steps / read_metadata read
 META_FILE = "meta.json"
 DATA_DIR = "data"
 
@@ -71,12 +78,13 @@ def write_steps(
     """Write step-level TensorDict chunks into a dataset directory, atomically.
 
     Args:
-        path: the dataset directory to create.
+        path: the dataset directory to create (a symbolic link to one is written through).
         chunks: an iterable of TensorDicts with batch size ``[n]`` that concatenate (in order) to
             ``n_steps`` steps; all share the keys, dtypes and shapes of the first (a chunk that
             does not raises ``ValueError`` naming the key and the chunk's index).
         n_steps: total number of steps.
-        metadata: JSON-serialisable fields added to ``meta.json``.
+        metadata: JSON-serialisable fields added to ``meta.json`` (``format`` and ``version``
+            are write_steps' own: a different value raises ``ValueError``).
         overwrite: replace an existing dataset at ``path`` (otherwise ``FileExistsError``).
 
     Returns:
@@ -86,7 +94,19 @@ def write_steps(
     path = Path(path)
     if path.exists() and not overwrite:
         raise FileExistsError(f"dataset directory {path} exists; pass overwrite=True to replace it")
-    tmp = path.with_name(f"{path.name}.tmp-{os.getpid()}")
+    for field, value in (("format", FORMAT), ("version", VERSION)):
+        if metadata and field in metadata and metadata[field] != value:  # the readers would refuse the dataset
+            raise ValueError(f"metadata sets {field}={metadata[field]!r}; write_steps writes {field} {value!r}")
+    real = Path(os.path.realpath(path))  # a symlinked dataset directory is written through: the link stays
+    real.parent.mkdir(parents=True, exist_ok=True)
+    _sweep(real)
+    tmp = real.with_name(f"{real.name}.tmp-{owner()}")
+    with claimed(tmp, _old_name(real)):  # kept by the sweep of another thread of this process
+        _write_steps(real, tmp, chunks, n_steps, metadata)
+    return read_steps(path)
+
+
+def _write_steps(real: Path, tmp: Path, chunks, n_steps: int, metadata) -> None:
     if tmp.exists():
         shutil.rmtree(tmp)
     tmp.mkdir(parents=True)
@@ -120,11 +140,10 @@ def write_steps(
         }
         (tmp / META_FILE).write_text(json.dumps(meta, indent=1))
         del out
-        _replace_dir(tmp, path)
+        _replace_dir(tmp, real)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-    return read_steps(path)
 
 
 def read_steps(path: str | os.PathLike, in_memory: bool = False) -> TensorStorage:
@@ -146,9 +165,7 @@ def read_steps(path: str | os.PathLike, in_memory: bool = False) -> TensorStorag
         raise FileNotFoundError(f"{path} is not an awp_rl dataset: missing {meta_file}")
     if not (data_dir / "meta.json").is_file():
         raise FileNotFoundError(f"{path} is not an awp_rl dataset: missing memmap data in {data_dir}")
-    meta = json.loads(meta_file.read_text())
-    if meta.get("format") != FORMAT:
-        raise ValueError(f"{meta_file} has format {meta.get('format')!r}, expected {FORMAT!r}")
+    _check_meta(json.loads(meta_file.read_text()), meta_file)
     data = TensorDict.load_memmap(data_dir)
     if in_memory:
         data = data.clone()  # plain tensors
@@ -156,11 +173,22 @@ def read_steps(path: str | os.PathLike, in_memory: bool = False) -> TensorStorag
 
 
 def read_metadata(path: str | os.PathLike) -> dict:
-    """The ``meta.json`` of a dataset directory."""
+    """The ``meta.json`` of a dataset directory (``ValueError`` for another format or version)."""
     meta_file = Path(path) / META_FILE
     if not meta_file.is_file():
         raise FileNotFoundError(f"{path} is not an awp_rl dataset: missing {meta_file}")
-    return json.loads(meta_file.read_text())
+    return _check_meta(json.loads(meta_file.read_text()), meta_file)
+
+
+def _check_meta(meta, meta_file: Path) -> dict:
+    """``meta`` if it is the metadata of a dataset of a format and version this code reads."""
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+        found = meta.get("format") if isinstance(meta, dict) else meta
+        raise ValueError(f"{meta_file} has format {found!r}, expected {FORMAT!r}")
+    if meta.get("version") not in READ_VERSIONS:
+        expected = " or ".join(map(str, READ_VERSIONS))
+        raise ValueError(f"{meta_file} has version {meta.get('version')!r}; this awp_rl reads version {expected}")
+    return meta
 
 
 def storage_data(storage) -> TensorDictBase:
@@ -207,17 +235,32 @@ def _check_layout(chunk: TensorDictBase, layout: dict, index: int) -> None:
         raise ValueError(f"chunk {index} has keys {extra} that the first chunk has not")
 
 
+def _old_name(dst: Path) -> Path:
+    return dst.with_name(f"{dst.name}.old-{owner()}")
+
+
+def _sweep(dst: Path) -> None:
+    """Remove the ``<dst>.tmp-<pid>[-<host>]`` / ``<dst>.old-<pid>[-<host>]`` left by writers that are
+    gone (killed mid-write); those of a live writer stay. (Entries without a host are the older
+    ``<dst>.tmp-<pid>`` names.)"""
+    pattern = re.escape(dst.name) + r"\.(?:tmp|old)-(?P<pid>\d+)(?:-(?P<host>[0-9a-f]{8}))?"
+    sweep_temporaries(dst.parent, pattern)
+
+
 def _replace_dir(src: Path, dst: Path) -> None:
     # os.replace cannot replace a non-empty directory: move the old one aside first.
-    if dst.exists():
-        old = dst.with_name(f"{dst.name}.old-{os.getpid()}")
+    if os.path.lexists(dst):
+        old = _old_name(dst)
         os.replace(dst, old)
         try:
             os.replace(src, dst)
         except BaseException:
             os.replace(old, dst)  # put the old dataset back
             raise
-        shutil.rmtree(old, ignore_errors=True)
+        if old.is_symlink() or not old.is_dir():  # rmtree refuses a link (and a file): remove the entry itself
+            old.unlink(missing_ok=True)
+        else:
+            shutil.rmtree(old, ignore_errors=True)  # what a reader still holds open: swept by the next write
     else:
         os.replace(src, dst)
 

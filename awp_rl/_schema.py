@@ -51,7 +51,16 @@ def _kind_error(key: str, value: Any, default: Any) -> str | None:
     return None
 
 
-def _walk(value: Any, default: Any, key: str, free: Sequence[str], where: str, errors: list[str]) -> None:
+def _walk(value: Any, default: Any, key: str, free: Sequence[str], where: str, errors: list[str],
+          loose: Sequence[str] = (), kinds: Mapping[str, tuple[type, ...]] | None = None) -> None:
+    if key in loose:  # its builder checks it: several forms are valid (a normaliser: a name or a spec)
+        return
+    if kinds and key in kinds:
+        if value is not None and not isinstance(value, kinds[key]):
+            names = " or ".join({"list": "a list", "dict": "a mapping"}.get(t.__name__, t.__name__) for t in kinds[key])
+            hint = f"; on the command line write {key}=[{value}]" if isinstance(value, str) and list in kinds[key] else ""
+            errors.append(f"{key}={value!r}: expected {names} (the default is {default!r}){hint}")
+        return
     error = _kind_error(key, value, default)
     if error is not None:
         errors.append(error)
@@ -62,8 +71,8 @@ def _walk(value: Any, default: Any, key: str, free: Sequence[str], where: str, e
     for name, sub in value.items():
         path = f"{key}.{name}" if key else str(name)
         if name in default:
-            _walk(sub, default[name], path, free, where, errors)
-        elif not open_section and not any(path == f or path.startswith(f + ".") for f in free):
+            _walk(sub, default[name], path, free, where, errors, loose, kinds)
+        elif not open_section and not any(path == f or path.startswith(f + ".") for f in (*free, *loose)):
             names = [str(k) for k in default]
             close = difflib.get_close_matches(str(name), names, n=1) or [
                 k for k in names if str(name).startswith(k) or k.startswith(str(name))][:1]
@@ -73,7 +82,8 @@ def _walk(value: Any, default: Any, key: str, free: Sequence[str], where: str, e
                           f"'+' override set it){hint}")
 
 
-def check_config(cfg: Any, base: str | Path | Mapping | DictConfig, *, free: Sequence[str] = ()) -> None:
+def check_config(cfg: Any, base: str | Path | Mapping | DictConfig, *, free: Sequence[str] = (),
+                 loose: Sequence[str] = (), kinds: Mapping[str, tuple[type, ...]] | None = None) -> None:
     """ValueError naming every key of ``cfg`` that ``base`` lacks and every value of another kind.
 
     Args:
@@ -82,6 +92,8 @@ def check_config(cfg: Any, base: str | Path | Mapping | DictConfig, *, free: Seq
         free: sections that take options ``base`` does not list (each checked by the builder that
             reads it, e.g. ``loss`` by ``AWPLoss``'s signature); their listed keys are still checked.
             A section whose default is ``{}`` is free as well.
+        loose: keys not checked at all, nor anything below them (their builders take several forms).
+        kinds: ``{key: types}`` for keys that take other kinds than their default's (checked, not below).
 
     >>> check_config({"train": {"steps": 5}}, {"train": {"steps": 100, "bf16": False}})
     >>> check_config({"train": {"stpes": 5}}, {"train": {"steps": 100}})
@@ -104,7 +116,7 @@ def check_config(cfg: Any, base: str | Path | Mapping | DictConfig, *, free: Seq
         value = resolved
     default = _unresolved_as_free(default)
     errors: list[str] = []
-    _walk(value, default, "", tuple(free), where, errors)
+    _walk(value, default, "", tuple(free), where, errors, tuple(loose), dict(kinds or {}))
     if errors:
         raise ValueError("config: " + "\n  ".join(errors))
 

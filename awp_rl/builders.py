@@ -115,19 +115,25 @@ def flag(cfg: DictConfig, key: str, default: bool) -> bool:
 
 # sections whose options are passed on by name (checked by check_options): config.yaml lists some of them
 OPEN_SECTIONS = ("tokenizer", "loss", "eval.adaol.hook", "baselines.diffusion_actor")
+# keys of several valid forms, checked by what reads them: a normaliser is a name or a spec mapping
+# (make_normalizers), the horizons are Horizons fields (check_options)
+LOOSE_KEYS = ("data.normalizers", "model.horizons")
+# keys of other kinds than their default: contact domains may be a mapping {name: shift} (make_domains)
+OTHER_KINDS = {"eval.domains": (list, dict)}
 
 
 def check_config(cfg: Any, base: str | os.PathLike | Mapping) -> None:
     """A recipe's composed config against its ``config.yaml`` (``base``): a key it lacks (a misspelt
     one in a preset file or a ``+`` override, which hydra merges silently) or a value of another kind
     than the default (``eval.domains=texture``, a string where a list goes) is refused by name. The
-    :data:`OPEN_SECTIONS` take options ``config.yaml`` does not list; :func:`check_options` checks them.
+    :data:`OPEN_SECTIONS` take options ``config.yaml`` does not list; :func:`check_options` checks them;
+    :data:`LOOSE_KEYS` and :data:`OTHER_KINDS` take more forms than their defaults (their builders check them).
     The recipes' ``main.py`` call it first; :func:`run_recipe` does not (a programmatic config need
     not carry every field).
     """
     from awp_rl._schema import check_config as _check
 
-    _check(cfg, base, free=OPEN_SECTIONS)
+    _check(cfg, base, free=OPEN_SECTIONS, loose=LOOSE_KEYS, kinds=OTHER_KINDS)
 
 
 _ABSENT = object()

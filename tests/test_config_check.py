@@ -49,7 +49,7 @@ def test_the_libero_config_passes_and_takes_a_run_name():
     ("+loss.p_actoin=0.5", ["loss", "p_actoin", "'p_action'"]),
     ("+baselines.diffusion_actor.stpes=5", ["baselines.diffusion_actor", "stpes"]),
     ("+model.sizes.world_model.dpeth=2", ["model.sizes.world_model", "dpeth"]),
-    ("eval.domains=texture", ["eval.domains='texture'", "expected a list", "eval.domains=[texture]"]),
+    ("eval.domains=texture", ["eval.domains='texture'", "expected a list or a mapping", "eval.domains=[texture]"]),
     ("optim.betas=0.9", ["optim.betas=0.9", "expected a list"]),
     ("train.steps=abc", ["train.steps='abc'", "expected an integer"]),
     ("train.steps=10.5", ["train.steps=10.5", "expected an integer"]),
@@ -65,6 +65,26 @@ def test_a_misspelt_key_or_a_value_of_another_kind_is_refused_by_name(override, 
         _check("pusht", override)
     for word in words:
         assert word in str(err.value), (word, str(err.value))
+
+
+@pytest.mark.parametrize("override", [
+    "data.normalizers.force=minmax",  # a spec is a name or a mapping: contact's default is a mapping
+    "+data.normalizers.force.clip=true",
+    "data.normalizers.action={type: quantile, clip: true}",
+    "+model.horizons.force_history=4",  # a Horizons field config.yaml does not list
+])
+def test_contact_takes_the_documented_forms_of_normalisers_and_horizons(override):
+    _check("contact", override)
+
+
+def test_contact_domains_may_be_a_mapping_of_shifts():
+    _check("contact", "~eval.domains", "+eval.domains={original: null, steep: {tilt_deg: 12.0}}")
+    with pytest.raises(ValueError, match=r"eval.domains='steep': expected a list or a mapping .*eval.domains=\[steep\]"):
+        _check("contact", "eval.domains=steep")
+
+
+def test_libero_reads_the_optimiser_fields_the_builders_read():
+    _check("libero", "data.path=/data/libero", "optim.eps=1e-6", "optim.fused=true")
 
 
 def test_a_contact_expert_option_is_checked_against_the_expert():

@@ -175,7 +175,7 @@ def _hold(path, conn, done):
 
 def test_a_held_lock_refuses_and_a_dead_holders_lock_is_taken_over(tmp_path):
     """While a live process holds the lock another is refused; once it died without releasing (the
-    file is left), the lock is taken over, also when its pid now names another live process."""
+    file is left), the lock is taken over."""
     path = tmp_path / "demos"
     ours, theirs = _fork.Pipe()
     done = _fork.Event()
@@ -190,10 +190,19 @@ def test_a_held_lock_refuses_and_a_dead_holders_lock_is_taken_over(tmp_path):
         done.set()
         child.join(10)
     lock = tmp_path / "demos.lock"
-    assert lock.exists()
-    lock.write_text(f"{os.getppid()} flock\n")  # left by a flock holder whose pid went to a live process
+    assert lock.exists() and lock.read_text().split() == [str(child.pid)]  # a bare pid: what older code reads
     storage = collect_demonstrations(CountingPixelEnv, expert, 1, path, seeds=0, progress=False)
     assert len(storage) == 3 and not lock.exists()
+
+
+def test_a_lock_naming_a_live_process_is_respected(tmp_path):
+    """A collector of the code before the flock claims by its pid alone (and reads the lock file as a
+    bare pid: the "<pid> flock" content written for a while made it take a live lock). Its lock, not
+    flocked, still names a live process: refused."""
+    path = tmp_path / "demos"
+    (tmp_path / "demos.lock").write_text(str(os.getppid()))  # a live process that holds no flock
+    with pytest.raises(RuntimeError, match=rf"being collected by process {os.getppid()} "):
+        collect_demonstrations(CountingPixelEnv, expert, 1, path, seeds=0, progress=False)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -358,3 +367,14 @@ def test_write_steps_refuses_metadata_that_would_make_an_unreadable_dataset(tmp_
     assert _names(tmp_path) == []
     write_steps(tmp_path / "ds", [_steps(1)], 3, {"version": 1, "format": "awp_rl.steps", "source": "copy"})
     assert read_metadata(tmp_path / "ds")["source"] == "copy"
+
+
+def test_a_sibling_that_only_looks_like_a_temporary_is_kept(tmp_path):
+    """The sweep took ``demos.old-2024`` (a user's backup: no host tag, 2024 no live pid) for an old
+    temporary and deleted it when ``demos`` was written."""
+    backup = tmp_path / "demos.old-2024"
+    backup.mkdir()
+    (backup / "keep.txt").write_text("mine")
+    (tmp_path / "demos.tmp-999999").mkdir()  # an older awp_rl's untagged temporary: kept, as that code did
+    write_steps(tmp_path / "demos", [_steps(1)], 3, overwrite=True)
+    assert (backup / "keep.txt").read_text() == "mine" and (tmp_path / "demos.tmp-999999").is_dir()

@@ -257,21 +257,13 @@ def _busy(path: Path, lock: Path, pid: int | None) -> RuntimeError:
     return RuntimeError(f"{path} is being collected by {who} (lock {lock}); wait for it or collect into another path")
 
 
-_FLOCKED = "flock"  # after the pid in a lock file claimed by flock
-
-
-def _read_lock(file: Path) -> tuple[int | None, bool]:
-    """The pid a lock file names (``None`` if none) and whether it was claimed by ``flock``."""
-    try:
-        words = file.read_text().split()
-        pid = int(words[0]) if words else 0
-    except (OSError, ValueError):
-        return None, False
-    return (pid if pid > 0 else None), words[1:2] == [_FLOCKED]
-
-
 def _read_pid(file: Path) -> int | None:
-    return _read_lock(file)[0]
+    """The pid a lock file names (``None`` if none or unreadable)."""
+    try:
+        pid = int(file.read_text().split()[0])
+    except (OSError, ValueError, IndexError):
+        return None
+    return pid if pid > 0 else None
 
 
 def _same_file(file: Path, fd: int) -> bool:
@@ -288,10 +280,11 @@ def _lock(path: Path) -> _Lock:
 
     ``<path>.lock`` holds the collector's pid (for the message). Where ``fcntl`` exists the claim
     is an exclusive ``flock`` on that file, held for the whole collection: the kernel releases it
-    when the process ends, however it ends, so a lock left by a dead process is simply taken over,
-    and two starters can never both hold it. A lock file that names a live process other than this
-    one and was not written by a flock holder (a collector of an older awp_rl, which claimed by pid
-    only) is respected too. Elsewhere the pid file is the lock (see :func:`_lock_by_pid`).
+    when the process ends, however it ends, so a lock left by a dead process is taken over, and two
+    starters can never both hold it. A lock file that names another live process is respected too
+    (a collector of an older awp_rl claims by the pid alone; a pid given to another process since
+    makes the lock look held: remove the file). Elsewhere the pid file is the lock (see
+    :func:`_lock_by_pid`).
     """
     lock = path.with_name(f"{path.name}.lock")
     lock.parent.mkdir(parents=True, exist_ok=True)
@@ -307,13 +300,13 @@ def _lock(path: Path) -> _Lock:
             if not _same_file(lock, fd):  # its holder released (removed) it between our open and flock
                 os.close(fd)
                 continue
-            # a lock left by a flock holder is stale now (the kernel released it): taken over, even if
-            # its pid was given to another process since
-            pid, flocked = _read_lock(lock)
-            if not flocked and pid and pid != os.getpid() and _alive(pid):  # a pid-only claim of an older awp_rl
+            # the file still names a live process: a collector of an older awp_rl, which claims by the
+            # pid alone (it reads the file as a bare pid, so this one writes it so too), is respected
+            pid = _read_pid(lock)
+            if pid and pid != os.getpid() and _alive(pid):
                 raise _busy(path, lock, pid)
             os.ftruncate(fd, 0)
-            os.write(fd, f"{os.getpid()} {_FLOCKED}\n".encode())
+            os.write(fd, f"{os.getpid()}\n".encode())
             return _Lock(lock, fd)
         except BaseException:
             try:

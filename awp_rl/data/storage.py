@@ -240,10 +240,10 @@ def _old_name(dst: Path) -> Path:
 
 
 def _sweep(dst: Path) -> None:
-    """Remove the ``<dst>.tmp-<pid>[-<host>]`` / ``<dst>.old-<pid>[-<host>]`` left by writers that are
-    gone (killed mid-write); those of a live writer stay. (Entries without a host are the older
-    ``<dst>.tmp-<pid>`` names.)"""
-    pattern = re.escape(dst.name) + r"\.(?:tmp|old)-(?P<pid>\d+)(?:-(?P<host>[0-9a-f]{8}))?"
+    """Remove the ``<dst>.tmp-<pid>-<host>`` / ``<dst>.old-<pid>-<host>`` left by writers that are
+    gone (killed mid-write); those of a live writer stay. Only names this code writes (with the host
+    tag): a ``<dst>.old-2024`` backup of the user's, or an older awp_rl's untagged temporary, is kept."""
+    pattern = re.escape(dst.name) + r"\.(?:tmp|old)-(?P<pid>\d+)-(?P<host>[0-9a-f]{8})"
     sweep_temporaries(dst.parent, pattern)
 
 

@@ -60,6 +60,8 @@ optim:
   lr: 1e-4
   betas: [0.9, 0.999]
   weight_decay: 0.0
+  eps: 1.0e-8
+  fused: false                      # torch's fused AdamW kernel
   decay_steps: 0.5                  # fraction of train.steps (or a count) of linear decay to final_lr_fraction
   final_lr_fraction: 0.01
 

@@ -37,7 +37,7 @@ from torchrl.data import TensorStorage, Unbounded
 from torchrl.envs import CatFrames, Compose, ObservationTransform, RenameTransform, Transform, TransformedEnv
 from torchrl.envs import UnsqueezeTransform
 
-from awp_rl.builders import (check_config, flag, make_loss, make_normalizers, make_optimizer, make_sampler,
+from awp_rl.builders import (check_config, check_options, flag, make_loss, make_normalizers, make_optimizer, make_sampler,
                              make_scheduler, make_tokenizer, output_dir, refuse_past_steps)
 from awp_rl.training import LAST_CHECKPOINT, Trainer, fit_tokenizer, make_logger, truncate_csv_logs
 
@@ -441,6 +441,7 @@ def _env_for_seed(cfg, task_id, text, seed):
 @hydra.main(version_base="1.3", config_path=".", config_name="config")
 def main(cfg: DictConfig) -> None:
     check_config(cfg, Path(__file__).with_name("config.yaml"))  # a misspelt preset field or + override: refused
+    check_options(cfg)  # and the options of loss / tokenizer / horizons, before the data is converted
     try:
         check_requirements(cfg)  # fail before any time is spent
     except RequirementsError as err:

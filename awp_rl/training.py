@@ -673,11 +673,12 @@ def fit_tokenizer(tokenizer, storage, path: str | os.PathLike, *, steps: int, re
             saved = {}
         if (saved.get("config") == tokenizer.config() and saved.get("steps") == int(steps)
                 and saved.get("train") == settings and saved.get("data") == data):
-            if saved.get("crc32") == tree_crc32(saved.get("state_dict")):
+            # a file saved before the checksum has none: reused, as before (adapter files likewise)
+            if "crc32" not in saved or saved["crc32"] == tree_crc32(saved.get("state_dict")):
                 tokenizer.load_state_dict(saved["state_dict"])
                 tokenizer.requires_grad_(False)
                 return tokenizer, {"trained": False, "loaded": True, "final_loss": saved.get("final_loss")}
-            warnings.warn(f"{path}: the saved tokenizer's weights fail their checksum (or predate it); "
+            warnings.warn(f"{path}: the saved tokenizer's weights fail their checksum (the file is damaged); "
                           "training it again", stacklevel=2)
     losses = train_tokenizer(tokenizer, storage, steps=int(steps), **kwargs)
     state = tokenizer.state_dict()

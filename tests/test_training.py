@@ -326,6 +326,10 @@ def test_fit_tokenizer_retrains_a_damaged_saved_tokenizer(tmp_path):
         again, info = fit_tokenizer(tok(), storage, path, steps=2, batch_size=4, progress=False)
     assert info["trained"] and torch.equal(again.state_dict()[key], trained.state_dict()[key])
     assert fit_tokenizer(tok(), storage, path, steps=2, batch_size=4, progress=False)[1]["loaded"]  # replaced
+    saved = torch.load(path, weights_only=True)
+    del saved["crc32"]  # a file saved before the checksum: reused
+    torch.save(saved, path)
+    assert fit_tokenizer(tok(), storage, path, steps=2, batch_size=4, progress=False)[1]["loaded"]
     path.write_bytes(path.read_bytes()[:100])  # truncated
     with pytest.warns(UserWarning, match="cannot read the saved tokenizer"):
         assert fit_tokenizer(tok(), storage, path, steps=2, batch_size=4, progress=False)[1]["trained"]

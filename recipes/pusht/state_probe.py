@@ -6,11 +6,11 @@ seeds like the recipe's tables (mean over seeds of the per-episode maximum rewar
 the agent and block pose, so it tells apart what the data allows from what AWP learns of it in a
 budget, and how the block angle should be coded::
 
-    python recipes/pusht/state_probe.py outputs/pusht/main/demos --angle cos_sin   # 0.369 (2026-12-15)
-    python recipes/pusht/state_probe.py outputs/pusht/main_radians/demos --angle radians   # 0.187 (demos of env.block_angle=radians)
+    python recipes/pusht/state_probe.py outputs/pusht/main/demos --angle cos_sin   # 0.366 (2026-12-23)
+    python recipes/pusht/state_probe.py outputs/pusht/main_radians/demos --angle radians   # 0.231 (demos of env.block_angle=radians)
 
-(Both figures, and the probe's figures in the README, predate 2026-12-23: the probe executed unclamped
-actions, and with ``--angle radians`` read gym's wrapped angle against the demos' unwrapped one.)
+(Until 2026-12-23 the probe executed unclamped actions, and with ``--angle radians`` read gym's wrapped
+angle against the demos' unwrapped one: 0.369 and 0.187 then. The README's probe figures are re-measured.)
 
 The demonstrations must hold the privileged state (``env.block_pose_in_state=true``): agent x, y,
 block x, y and the angle in radians (5 values; ``--angle radians`` needs these) or as cos, sin (6).

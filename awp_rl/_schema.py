@@ -2,8 +2,8 @@
 
 Hydra refuses a command-line override of a key the config lacks (without ``+``), but a preset file
 or a ``+`` override adds any key silently — a misspelt ``train.stpes: 5`` trained the default
-number of steps without a word. And hydra reads ``eval.domains=texture`` as the string
-``"texture"``, which the recipe then iterated letter by letter. :func:`check_config` refuses both
+number of steps without a word. And hydra reads ``model.x0_prediction=world_model`` as the string
+``"world_model"``, which the recipe then took letter by letter. :func:`check_config` refuses both
 by name before anything runs: every key must be one the recipe's ``config.yaml`` has (or sit under
 a section whose options are checked elsewhere), and every value must be of its default's kind.
 """
@@ -57,7 +57,8 @@ def _walk(value: Any, default: Any, key: str, free: Sequence[str], where: str, e
         return
     if kinds and key in kinds:
         if value is not None and not isinstance(value, kinds[key]):
-            names = " or ".join({"list": "a list", "dict": "a mapping"}.get(t.__name__, t.__name__) for t in kinds[key])
+            names = " or ".join({"list": "a list", "dict": "a mapping", "str": "a name"}.get(t.__name__, t.__name__)
+                                for t in kinds[key])
             hint = f"; on the command line write {key}=[{value}]" if isinstance(value, str) and list in kinds[key] else ""
             errors.append(f"{key}={value!r}: expected {names} (the default is {default!r}){hint}")
         return

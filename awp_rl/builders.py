@@ -118,14 +118,15 @@ OPEN_SECTIONS = ("tokenizer", "loss", "eval.adaol.hook", "baselines.diffusion_ac
 # keys of several valid forms, checked by what reads them: a normaliser is a name or a spec mapping
 # (make_normalizers), the horizons are Horizons fields (check_options)
 LOOSE_KEYS = ("data.normalizers", "model.horizons")
-# keys of other kinds than their default: contact domains may be a mapping {name: shift} (make_domains)
-OTHER_KINDS = {"eval.domains": (list, dict)}
+# keys of other kinds than their default (make_domains reads them): a list of names, one name, or for
+# contact a mapping {name: shift}
+OTHER_KINDS = {"eval.domains": (list, str, dict)}
 
 
 def check_config(cfg: Any, base: str | os.PathLike | Mapping) -> None:
     """A recipe's composed config against its ``config.yaml`` (``base``): a key it lacks (a misspelt
     one in a preset file or a ``+`` override, which hydra merges silently) or a value of another kind
-    than the default (``eval.domains=texture``, a string where a list goes) is refused by name. The
+    than the default (``model.x0_prediction=world_model``, a string where a list goes) is refused by name. The
     :data:`OPEN_SECTIONS` take options ``config.yaml`` does not list; :func:`check_options` checks them;
     :data:`LOOSE_KEYS` and :data:`OTHER_KINDS` take more forms than their defaults (their builders check them).
     The recipes' ``main.py`` call it first; :func:`run_recipe` does not (a programmatic config need

@@ -49,7 +49,9 @@ def test_the_libero_config_passes_and_takes_a_run_name():
     ("+loss.p_actoin=0.5", ["loss", "p_actoin", "'p_action'"]),
     ("+baselines.diffusion_actor.stpes=5", ["baselines.diffusion_actor", "stpes"]),
     ("+model.sizes.world_model.dpeth=2", ["model.sizes.world_model", "dpeth"]),
-    ("eval.domains=texture", ["eval.domains='texture'", "expected a list or a mapping", "eval.domains=[texture]"]),
+    ("model.x0_prediction=world_model", ["model.x0_prediction='world_model'", "expected a list",
+                                         "model.x0_prediction=[world_model]"]),
+    ("eval.domains=5", ["eval.domains=5", "expected a list or a name or a mapping"]),
     ("optim.betas=0.9", ["optim.betas=0.9", "expected a list"]),
     ("train.steps=abc", ["train.steps='abc'", "expected an integer"]),
     ("train.steps=10.5", ["train.steps=10.5", "expected an integer"]),
@@ -79,8 +81,7 @@ def test_contact_takes_the_documented_forms_of_normalisers_and_horizons(override
 
 def test_contact_domains_may_be_a_mapping_of_shifts():
     _check("contact", "~eval.domains", "+eval.domains={original: null, steep: {tilt_deg: 12.0}}")
-    with pytest.raises(ValueError, match=r"eval.domains='steep': expected a list or a mapping .*eval.domains=\[steep\]"):
-        _check("contact", "eval.domains=steep")
+    _check("contact", "eval.domains=tilt")  # one name: make_domains takes it as [tilt]
 
 
 def test_libero_reads_the_optimiser_fields_the_builders_read():
@@ -97,7 +98,8 @@ def test_a_contact_expert_option_is_checked_against_the_expert():
                                       "train.steps=1e3", "optim.lr=1", "eval.num_steps=5", "model.sizes={}",
                                       "tokenizer.kind=conv_autoencoder", "+tokenizer.latent_channels=4",
                                       "+loss.world_model_weight=0.5", "+eval.adaol.hook.background=true",
-                                      "+baselines.diffusion_actor.grad_clip=1.0", "eval.domains=[texture,light]"])
+                                      "+baselines.diffusion_actor.grad_clip=1.0", "eval.domains=[texture,light]",
+                                      "eval.domains=texture"])
 def test_what_the_recipe_reads_is_accepted(override):
     _check("pusht", override)
 

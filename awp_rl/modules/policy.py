@@ -600,8 +600,9 @@ class AdaWorldPolicy(TensorDictModuleBase):
                       **compile_options) -> "AdaWorldPolicy":
         """A frozen copy of this policy for acting fast (deployment, evaluation of a fixed policy).
 
-        The copy's streams hold their weights in ``dtype`` and compute under autocast (the tokenizer,
-        the normalisers and the Euler integration stay fp32; ``None`` or fp32 keeps fp32 weights).
+        The copy's streams hold their weights in ``dtype`` and compute under autocast (the tokenizer
+        and the normalisers keep this policy's dtype, the Euler integration runs in fp32; ``None`` or
+        fp32 gives fp32 stream weights, also from a float64 or bf16 policy).
         With ``compile`` the blocks' passes (cached sampling's two, the uncached one) go through
         Inductor with the weights folded into the graph as constants (``freezing``: weights
         pre-packed for the CPU GEMM kernels) and ``max_autotune`` (``compile_options`` override
@@ -628,8 +629,8 @@ class AdaWorldPolicy(TensorDictModuleBase):
         else:
             if dtype not in (torch.bfloat16, torch.float16):
                 raise ValueError(f"for_inference: dtype must be torch.bfloat16 or torch.float16 (autocast's reduced "
-                                 f"precisions) or None / torch.float32, got {dtype}; for a float64 policy use "
-                                 "policy.double()")
+                                 f"precisions) or None / torch.float32, got {dtype}; for float64 inference act "
+                                 "with policy.double() itself")
             if dtype == torch.bfloat16 and all(p.device.type == "cpu" for p in self.parameters()):
                 from awp_rl._checks import warn_slow_bf16
 

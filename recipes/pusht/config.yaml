@@ -69,7 +69,7 @@ train:
   batch_size: 64           # per process (DDP: global batch = batch_size * world size)
   grad_clip: 1.0
   ema_decay: 0.995
-  bf16: false              # autocast bf16 on CPU: faster for `small`, slower for `tiny` (measured)
+  bf16: false              # autocast bf16 on CPU: faster for `small`, slower for `tiny` (measured on AMX hosts; without AMX / AVX512-BF16 ~90x slower)
   compile: false           # torch.compile the blocks (needs loss.mode_split=exact); small, bf16, one core: 1.4-1.55x per step after 3.5-5 min compiling
   log_every: 25
   checkpoint_every: 500

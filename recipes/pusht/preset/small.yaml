@@ -1,7 +1,7 @@
 # @package _global_
 # The full `small` run (issue 6, acceptance 3; measured in part: recipes/pusht/README.md): small streams (17.1 M world model + 8.9 M action
-# expert), 64² frames, bf16 autocast (1.3x faster than fp32 here: 1.8 vs 2.4 s per batch-32 step on
-# one core), 200 demonstrations, all four domains with AWP and AWP(ol), the sampling-steps ablation
+# expert), 64² frames, bf16 autocast (1.3x faster than fp32 on the AMX hosts: 1.8 vs 2.4 s per batch-32 step on
+# one core; ~90x slower on CPUs without AVX512-BF16 / AMX, where train.bf16=false), 200 demonstrations, all four domains with AWP and AWP(ol), the sampling-steps ablation
 # and the DiffusionActor reference. Ablation runs (one training each): see recipes/pusht/README.md.
 name: small
 env: {image_size: 64}

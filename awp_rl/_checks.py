@@ -39,6 +39,8 @@ def warn_slow_bf16(where: str) -> None:
     if not cpu_has_fast_bf16():
         import warnings
 
+        import torch
+
         warnings.warn(f"{where}: this CPU has no native bf16 matmul (no AVX512-BF16 / AMX; torch reports "
-                      f"{__import__('torch').backends.cpu.get_cpu_capability()}): bf16 is emulated here and ~90x slower "
+                      f"{torch.backends.cpu.get_cpu_capability()}): bf16 is emulated here and ~90x slower "
                       "than fp32, not faster; use fp32", stacklevel=3)

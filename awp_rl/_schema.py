@@ -16,7 +16,8 @@ from typing import Any, Mapping, Sequence
 
 from omegaconf import DictConfig, OmegaConf
 
-_BOOL_WORDS = ("true", "false", "yes", "no", "on", "off", "1", "0")  # what builders.flag reads
+# the words builders.flag reads as booleans (as YAML does)
+TRUE_WORDS, FALSE_WORDS = ("true", "yes", "on", "1"), ("false", "no", "off", "0")
 
 
 def _kind_error(key: str, value: Any, default: Any) -> str | None:
@@ -29,7 +30,7 @@ def _kind_error(key: str, value: Any, default: Any) -> str | None:
     if default is None or value is None or isinstance(default, str):
         return None
     if isinstance(default, bool):
-        ok = isinstance(value, bool) or (isinstance(value, str) and value.lower() in _BOOL_WORDS) or (
+        ok = isinstance(value, bool) or (isinstance(value, str) and value.lower() in TRUE_WORDS + FALSE_WORDS) or (
             isinstance(value, int) and value in (0, 1))
         return None if ok else f"{key}={value!r}: expected true or false"
     if isinstance(default, numbers.Number):

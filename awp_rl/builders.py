@@ -45,6 +45,7 @@ from typing import Any, Callable, Mapping, Sequence
 import torch
 from omegaconf import DictConfig, OmegaConf
 
+from awp_rl._schema import FALSE_WORDS as _FALSE, TRUE_WORDS as _TRUE
 from awp_rl.modules.config import Horizons, StreamConfig, preset
 
 __all__ = [
@@ -90,9 +91,6 @@ def as_config(cfg: Any) -> DictConfig:
 def _get(cfg: DictConfig, key: str, default: Any = None) -> Any:
     value = OmegaConf.select(cfg, key, default=default)
     return default if value is None else value
-
-
-_TRUE, _FALSE = ("true", "yes", "on", "1"), ("false", "no", "off", "0")
 
 
 def flag(cfg: DictConfig, key: str, default: bool) -> bool:
@@ -397,13 +395,9 @@ def make_sampler(cfg: Any, storage, *, rank: int = 0, batch_size: int | None = N
 # ----------------------------------------------------------------------------------------- model
 def _tokenizer_options() -> dict[str, tuple[str, ...]]:
     """``{kind: option names}`` of every known tokenizer kind (its constructor's arguments)."""
-    import inspect
-
     from awp_rl.modules.tokenizers import TOKENIZERS, WAN_VAE_OPTIONS
 
-    options = {kind: tuple(name for name, p in inspect.signature(cls.__init__).parameters.items()
-                           if name != "self" and p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY))
-               for kind, cls in TOKENIZERS.items()}
+    options = {kind: _keyword_names(cls.__init__) for kind, cls in TOKENIZERS.items()}
     options["wan_vae"] = WAN_VAE_OPTIONS
     return options
 
@@ -510,6 +504,7 @@ def _refuse_unknown_kwargs(section: str, options: Any, fn: Callable, skip: Seque
 _TOKENIZER_TRAIN_OPTIONS = ("steps", "batch_size", "lr")
 _DIFFUSION_ACTOR_OPTIONS = {"model": ("num_steps", "hidden", "depth", "beta_start", "beta_end", "clip_actions"),
                             "train": ("steps", "lr", "batch_size", "weight_decay", "grad_clip")}
+_DIFFUSION_ACTOR_KNOWN = ("enabled", *_DIFFUSION_ACTOR_OPTIONS["model"], *_DIFFUSION_ACTOR_OPTIONS["train"])
 
 
 def check_options(cfg: Any) -> None:
@@ -548,7 +543,7 @@ def check_options(cfg: Any) -> None:
     _horizons(cfg)
     _size_overrides(cfg)
     _refuse_unknown_options("baselines.diffusion_actor", _plain(_get(cfg, "baselines.diffusion_actor", {})) or {},
-                            ("enabled", *_DIFFUSION_ACTOR_OPTIONS["model"], *_DIFFUSION_ACTOR_OPTIONS["train"]))
+                            _DIFFUSION_ACTOR_KNOWN)
 
 
 def _obs_history(cfg: DictConfig) -> int:
@@ -883,7 +878,7 @@ def make_diffusion_baseline(cfg: Any, storage, *, progress: bool = False):
         obs_keys = ("state",) if flag(cfg, "env.block_pose_in_state", False) else ("state", "block_pose")
     opts = _plain(_get(cfg, "baselines.diffusion_actor", {})) or {}
     model_keys = _DIFFUSION_ACTOR_OPTIONS["model"]
-    _refuse_unknown_options("baselines.diffusion_actor", opts, ("enabled", *model_keys, *_DIFFUSION_ACTOR_OPTIONS["train"]))
+    _refuse_unknown_options("baselines.diffusion_actor", opts, _DIFFUSION_ACTOR_KNOWN)
     kwargs = {k: opts[k] for k in model_keys if k in opts}
     torch.manual_seed(int(_get(cfg, "seed", 0)))
     baseline = _make(storage, history=h.history, horizon=h.horizon, obs_keys=obs_keys, **kwargs)

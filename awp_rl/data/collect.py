@@ -191,13 +191,14 @@ def _collect(path: Path, env_factory, expert_fn, n_episodes, seeds, request, pro
     done = {i for i in range(n_episodes) if (episodes_dir / _episode_name(i)).is_dir()}
     env = env_factory(**env_kwargs)
     policy = _as_policy(env, expert_fn)
+    reset = _resettable(expert_fn)
     try:
         bar = tqdm(total=n_episodes, initial=len(done), disable=not progress, desc="demonstrations", unit="ep")
         with bar:
             for i in range(n_episodes):
                 if i in done:
                     continue
-                if _resettable(expert_fn):  # a stateful expert forgets the last (or cut-off) episode: resumed == uninterrupted
+                if reset:  # a stateful expert forgets the last (or cut-off) episode: resumed == uninterrupted
                     expert_fn.reset()
                 env.set_seed(seeds[i])
                 with torch.no_grad():

@@ -30,7 +30,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from torchrl.data import TensorStorage
 
-from awp_rl._io import claimed, owner, sweep_temporaries
+from awp_rl._io import _remove, claimed, owner, sweep_temporaries
 
 FORMAT = "awp_rl.steps"
 VERSION = 1  # the layout version write_steps writes
@@ -257,10 +257,7 @@ def _replace_dir(src: Path, dst: Path) -> None:
         except BaseException:
             os.replace(old, dst)  # put the old dataset back
             raise
-        if old.is_symlink() or not old.is_dir():  # rmtree refuses a link (and a file): remove the entry itself
-            old.unlink(missing_ok=True)
-        else:
-            shutil.rmtree(old, ignore_errors=True)  # what a reader still holds open: swept by the next write
+        _remove(old)  # a link or file unlinked, a folder removed; what is left is swept by the next write
     else:
         os.replace(src, dst)
 
